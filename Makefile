@@ -1,0 +1,42 @@
+# vln_jax: the two commands a fresh machine needs are `make demo` and `make test`.
+PY      ?= python3
+VENV    := .venv
+VPY     := $(VENV)/bin/python
+STAMP   := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+OUT     ?= out/demo
+export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
+export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS ?= 0
+export JAX_DEFAULT_MATMUL_PRECISION ?= highest
+export MUJOCO_GL ?= disable
+export PYTHONUNBUFFERED := 1
+
+.PHONY: setup test demo bench lint scene clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(VPY) || $(PY) -m venv $(VENV)
+	$(VPY) -m pip install -q --upgrade pip
+	$(VPY) -m pip install -q -e '.[test]'
+	rm -f $(VENV)/.installed-*
+	touch $@
+
+# pytest exit code 5 ("no tests collected") is a failure here, never a silent pass.
+test: setup
+	$(VPY) -m pytest tests; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
+
+demo: setup
+	$(VPY) -m experiments.demo --out $(OUT)
+
+bench: setup
+	$(VPY) -m experiments.benchmark world
+
+lint: setup
+	$(VPY) -m ruff check vln_jax experiments tests bench
+
+scene: setup
+	$(VPY) -m experiments.scene --seed 3 --out out/scene_3 --frames 4
+
+clean:
+	rm -rf out .pytest_cache .ruff_cache
