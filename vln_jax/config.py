@@ -80,8 +80,8 @@ class SceneConfig:
     max_objects_per_room: int = 6
     # Fixed geometry budget: every house is padded to these sizes (masked), so a batch of
     # different houses compiles once.
-    max_boxes: int = 256
-    max_cylinders: int = 48
+    max_boxes: int = 128
+    max_cylinders: int = 32
     max_objects: int = 48
 
     def __post_init__(self) -> None:

@@ -1,0 +1,200 @@
+"""World benchmark: ray-cast camera frames/s and MJX physics steps/s (furnished vs empty).
+
+    python -m experiments.benchmark world [--part render|physics|all] [--out bench/results]
+
+Render: frames/s at 64/128/224 px for batches of 1024 and 4096 envs, each env in one of
+``--houses`` procedural houses at a random free-floor pose, plus ray-primitive tests/s and the
+fraction of the GPU's fp32 peak (FLOPs per test from ``render.FLOPS_PER_TEST``), and
+``mujoco.mjx.ray`` on the same houses and rays as the in-library baseline.
+Physics: MJX steps/s for the Go2 standing in furnished houses (house contact through K proxy
+boxes, several K) vs on an empty floor (K = 0), batch 1024-16384, compile times included.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bench.common import device_info, peak_fp32, print_table, time_fn, write_result
+from vln_jax.config import CameraConfig, PhysicsConfig, WorldConfig, to_dict
+from vln_jax.world import robot
+from vln_jax.world.scene_arrays import stack
+
+
+def make_houses(n: int, cfg: WorldConfig, seed0: int = 1000):
+    from vln_jax.world.export import free_poses
+    from vln_jax.world.scene import generate_house
+
+    houses, poses = [], []
+    rng = np.random.default_rng(0)
+    for s in range(seed0, seed0 + n):
+        h = generate_house(s, cfg.scene, cfg.geodesic)
+        houses.append(h)
+        poses.append(free_poses(h, cfg, 64, rng))
+    return houses, np.stack(poses)  # [NH, 64, 3]
+
+
+def env_batch(houses, poses, batch: int):
+    """Scenes [B, ...] (env b in house b % NH) and poses [B, 3]."""
+    nh = len(houses)
+    scenes = stack([h.to_arrays() for h in houses])
+    idx = np.arange(batch) % nh
+    pose = poses[idx, (np.arange(batch) // nh) % poses.shape[1]]
+    return jax.tree.map(lambda x: jnp.asarray(x[idx]), scenes), pose
+
+
+def camera_poses(pose: np.ndarray, mount: str):
+    from vln_jax.world import camera
+    from vln_jax.world.export import yaw_quat
+
+    pos = np.concatenate([pose[:, :2], np.full((len(pose), 1), robot.STANDING_HEIGHT)], 1)
+    quat = np.stack([yaw_quat(y) for y in pose[:, 2]])
+    cp, cq = jax.vmap(lambda p, q: camera.camera_pose(p, q, mount))(jnp.asarray(pos, jnp.float32),
+                                                                    jnp.asarray(quat, jnp.float32))
+    return cp, cq
+
+
+def render_part(houses, poses, resolutions, batches, reps: int) -> list[dict]:
+    from vln_jax.world import render
+
+    rows = []
+    info = device_info()
+    peak = peak_fp32(info)
+    nb = int(houses[0].to_arrays().box_center.shape[0])
+    nc = int(houses[0].to_arrays().cyl_center.shape[0])
+    for res in resolutions:
+        cam = CameraConfig(width=res, height=res)
+        for batch in batches:
+            scenes, pose = env_batch(houses, poses, batch)
+            cp, cq = camera_poses(pose, "head")
+            chunk = max(1, min(batch, (1 << 22) // (res * res)))
+            fn = jax.jit(lambda s, p, q: render.render_batch(s, p, q, cam, chunk=chunk))
+            t = time_fn(lambda: fn(scenes, cp, cq), reps=reps)
+            fps = batch / t["median_s"]
+            rays = fps * res * res
+            tests = rays * (nb + nc + 2)
+            flops = tests * render.FLOPS_PER_TEST
+            rows.append({"res": res, "batch": batch, "frames_per_s": fps, "rays_per_s": rays,
+                         "ray_prim_tests_per_s": tests, "achieved_tflops": flops / 1e12,
+                         "frac_fp32_peak": (flops / peak) if peak else None,
+                         "compile_s": t["first_call_s"] - t["median_s"], "median_s": t["median_s"],
+                         "chunk": chunk, "boxes": nb, "cylinders": nc})
+            print(rows[-1], flush=True)
+    return rows
+
+
+def mjx_ray_part(houses, poses, res: int, batch: int, reps: int) -> list[dict]:
+    """mjx.ray on the same house and rays: one house's geoms in an MJX model, vmapped rays."""
+    import mujoco
+    from mujoco import mjx
+
+    from vln_jax.world import camera, mjcf, render
+
+    cam = CameraConfig(width=res, height=res)
+    scene0 = houses[0].to_arrays()
+    m = mujoco.MjModel.from_xml_string(mjcf.house_only_mjcf(scene0))
+    mx = mjx.put_model(m)
+    dx = mjx.forward(mx, mjx.make_data(mx))
+    _, pose = env_batch(houses[:1], poses[:1], batch)
+    cp, cq = camera_poses(pose, "head")
+    dirs_cam = camera.ray_directions(cam).reshape(-1, 3)  # [HW, 3]
+
+    def one_frame(p, q):
+        rot = camera.quat_to_mat(q)
+        dirs = dirs_cam @ rot.T
+        dist, _ = jax.vmap(lambda v: mjx.ray(mx, dx, p, v, geomgroup=(1, 0, 0, 0, 0, 0)))(dirs)
+        return dist
+
+    fn = jax.jit(jax.vmap(one_frame))
+    t = time_fn(lambda: fn(cp, cq), reps=reps)
+    ours = jax.jit(lambda s, p, q: render.render_batch(s, p, q, cam, chunk=batch))
+    s1 = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (batch, *np.shape(x))), scene0)
+    t2 = time_fn(lambda: ours(s1, cp, cq), reps=reps)
+    return [{"res": res, "batch": batch, "impl": "mjx.ray (depth only, one house)", "frames_per_s": batch / t["median_s"],
+             "geoms": int(m.ngeom)},
+            {"res": res, "batch": batch, "impl": "vln_jax render (rgb+depth+semantic, same house)",
+             "frames_per_s": batch / t2["median_s"], "geoms": int(m.ngeom)}]
+
+
+def physics_part(houses, poses, batches, proxies, n_ctrl: int, reps: int) -> list[dict]:
+    from vln_jax.world import physics
+
+    rows = []
+    for k in proxies:
+        pcfg = PhysicsConfig(n_proxies=k)
+        world = physics.make_world(pcfg)
+        for batch in batches:
+            if k > 8 and batch > 4096:
+                continue
+            scenes, pose = env_batch(houses, poses, batch)
+            boxes = jax.vmap(physics.collision_boxes)(scenes)
+            t0 = time.perf_counter()
+            data = jax.jit(jax.vmap(lambda xy, yaw: physics.reset_data(world, xy, yaw)))(
+                jnp.asarray(pose[:, :2], jnp.float32), jnp.asarray(pose[:, 2], jnp.float32))
+            jax.block_until_ready(data)
+            reset_s = time.perf_counter() - t0
+            ctrl = jnp.broadcast_to(jnp.asarray(robot.HOME_CTRL, jnp.float32), (batch, 12))
+
+            def rollout(d, b, c):
+                def body(dd, _):
+                    return jax.vmap(lambda x, bb, cc: physics.control_step(world, x, cc, bb))(dd, b, c), None
+
+                d, _ = jax.lax.scan(body, d, None, length=n_ctrl)
+                return d
+
+            fn = jax.jit(rollout)
+            t = time_fn(lambda: fn(data, boxes, ctrl).qpos, reps=reps)
+            steps = batch * n_ctrl * pcfg.substeps / t["median_s"]
+            end = fn(data, boxes, ctrl)
+            z = np.asarray(end.qpos[:, 2])
+            rows.append({"variant": "empty floor" if k == 0 else f"furnished, {k} proxies", "proxies": k,
+                         "batch": batch, "physics_steps_per_s": steps,
+                         "control_steps_per_s": steps / pcfg.substeps,
+                         "compile_s": t["first_call_s"] - t["median_s"], "reset_s": reset_s,
+                         "median_s": t["median_s"], "ncon": int(world.model.nconmax) if hasattr(world.model, "nconmax") else None,
+                         "trunk_z_min": float(z.min()), "nan": bool(np.isnan(z).any())})
+            print(rows[-1], flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m experiments.benchmark world")
+    p.add_argument("--part", choices=("render", "physics", "all"), default="all")
+    p.add_argument("--out", default="bench/results")
+    p.add_argument("--houses", type=int, default=16)
+    p.add_argument("--reps", type=int, default=5)
+    p.add_argument("--resolutions", default="64,128,224")
+    p.add_argument("--render-batches", default="1024,4096")
+    p.add_argument("--physics-batches", default="1024,4096,8192,16384")
+    p.add_argument("--proxies", default="0,4,8,32")
+    p.add_argument("--n-ctrl", type=int, default=20, help="control steps per timed rollout")
+    args = p.parse_args(argv)
+    ints = lambda s: [int(v) for v in s.split(",") if v]
+    cfg = WorldConfig()
+    t0 = time.perf_counter()
+    houses, poses = make_houses(args.houses, cfg)
+    gen_s = time.perf_counter() - t0
+    print(f"generated {args.houses} houses in {gen_s:.1f} s", flush=True)
+    payload = {"config": {"world": to_dict(cfg), "args": vars(args)}, "house_generation_s": gen_s}
+    if args.part in ("render", "all"):
+        rows = render_part(houses, poses, ints(args.resolutions), ints(args.render_batches), args.reps)
+        print_table(rows, ["res", "batch", "frames_per_s", "ray_prim_tests_per_s", "achieved_tflops",
+                           "frac_fp32_peak", "compile_s"], "render")
+        payload["render"] = rows
+        base = mjx_ray_part(houses, poses, 64, 256, args.reps)
+        print_table(base, ["impl", "res", "batch", "frames_per_s", "geoms"], "mjx.ray baseline (same run)")
+        payload["mjx_ray_baseline"] = base
+        write_result("world_render", payload, args.out)
+    if args.part in ("physics", "all"):
+        rows = physics_part(houses, poses, ints(args.physics_batches), ints(args.proxies), args.n_ctrl, args.reps)
+        print_table(rows, ["variant", "batch", "physics_steps_per_s", "compile_s", "trunk_z_min", "nan"], "physics")
+        payload["physics"] = rows
+        empty = {r["batch"]: r["physics_steps_per_s"] for r in rows if r["proxies"] == 0}
+        payload["furnished_over_empty"] = {f'{r["proxies"]}@{r["batch"]}': r["physics_steps_per_s"] / empty[r["batch"]]
+                                           for r in rows if r["proxies"] > 0 and r["batch"] in empty}
+        print("furnished / empty:", payload["furnished_over_empty"])
+        write_result("world_physics", payload, args.out)

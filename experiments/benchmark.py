@@ -1,0 +1,21 @@
+"""Benchmarks (GPU). ``python -m experiments.benchmark world [flags]``; JSON under bench/results/."""
+
+from __future__ import annotations
+
+import sys
+
+SUITES = ("world",)
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] not in SUITES:
+        sys.exit(f"usage: python -m experiments.benchmark {{{'|'.join(SUITES)}}} [flags]; got {argv[:1]}")
+    if argv[0] == "world":
+        from bench import world
+
+        world.main(argv[1:])
+
+
+if __name__ == "__main__":
+    main()
