@@ -153,3 +153,8 @@ def test_restricted_room_types_are_respected():
 def test_negative_seed_rejected():
     with pytest.raises(ConfigError, match="seed"):
         generate_house(-1)
+
+
+def test_grid_too_small_for_house_is_a_clear_error():
+    with pytest.raises(ConfigError, match="geodesic.grid_size"):
+        generate_house(1, geo=GeodesicConfig(grid_size=32))

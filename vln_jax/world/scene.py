@@ -576,6 +576,10 @@ def generate_house(seed: int, cfg: SceneConfig | None = None, geo: GeodesicConfi
     else:
         raise ConfigError(f"scene: could not lay out a house with {cfg.min_rooms}-{cfg.max_rooms} rooms "
                           f"of min side {cfg.min_room_side} m; lower scene.min_room_side or raise scene.room_area")
+    span = max(bounds[2] - bounds[0], bounds[3] - bounds[1])
+    if span + 2 * geo.clearance > geo.grid_size * geo.cell_size:
+        raise ConfigError(f"geodesic.grid_size={geo.grid_size}: the grid ({geo.grid_size * geo.cell_size:.1f} m) "
+                          f"is smaller than this house ({span:.1f} m); raise geodesic.grid_size or cell_size")
     counts: dict[str, int] = {}
     rooms = []
     for i, (rect, rtype) in enumerate(zip(rects, types)):
