@@ -20,8 +20,12 @@ PEAK_BYTES_PER_S = {"H100": 3.35e12, "H200": 4.8e12}
 def device_info() -> dict[str, Any]:
     d = jax.devices()[0]
     kind = getattr(d, "device_kind", str(d))
-    return {"platform": d.platform, "device_kind": kind, "count": jax.device_count(),
-            "jax": jax.__version__}
+    return {
+        "platform": d.platform,
+        "device_kind": kind,
+        "count": jax.device_count(),
+        "jax": jax.__version__,
+    }
 
 
 def peak_fp32(info: dict[str, Any]) -> float | None:
@@ -33,9 +37,12 @@ def peak_fp32(info: dict[str, Any]) -> float | None:
 
 def git_commit() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True).stdout.strip()
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+        ).stdout.strip()
         return out.stdout.strip() + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return os.environ.get("VLN_COMMIT", "unknown")
@@ -73,8 +80,13 @@ def print_table(rows: Sequence[dict[str, Any]], cols: Sequence[str], title: str)
 def write_result(name: str, payload: dict[str, Any], out_dir: str) -> str:
     os.makedirs(out_dir, exist_ok=True)
     info = device_info()
-    doc = {"benchmark": name, "device": info, "commit": git_commit(),
-           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), **payload}
+    doc = {
+        "benchmark": name,
+        "device": info,
+        "commit": git_commit(),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        **payload,
+    }
     tag = info["device_kind"].replace(" ", "_")
     path = os.path.join(out_dir, f"{name}_{tag}.json")
     with open(path + ".tmp", "w") as f:

@@ -53,9 +53,18 @@ def camera_poses(pose: np.ndarray, mount: str):
 
     pos = np.concatenate([pose[:, :2], np.full((len(pose), 1), robot.STANDING_HEIGHT)], 1)
     quat = np.stack([yaw_quat(y) for y in pose[:, 2]])
-    cp, cq = jax.vmap(lambda p, q: camera.camera_pose(p, q, mount))(jnp.asarray(pos, jnp.float32),
-                                                                    jnp.asarray(quat, jnp.float32))
+    cp, cq = jax.vmap(lambda p, q: camera.camera_pose(p, q, mount))(
+        jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32)
+    )
     return cp, cq
+
+
+def chunked_render(scenes, cam_pos, cam_quat, cam: CameraConfig, chunk: int):
+    """render_batch over B envs in chunks of ``chunk`` (bounds live memory at large B)."""
+    from vln_jax.world import render
+
+    one = lambda args: render.render(args[0], args[1], args[2], cam)
+    return jax.lax.map(one, (scenes, cam_pos, cam_quat), batch_size=chunk)
 
 
 def render_part(houses, poses, resolutions, batches, reps: int) -> list[dict]:
@@ -72,17 +81,28 @@ def render_part(houses, poses, resolutions, batches, reps: int) -> list[dict]:
             scenes, pose = env_batch(houses, poses, batch)
             cp, cq = camera_poses(pose, "head")
             chunk = max(1, min(batch, (1 << 22) // (res * res)))
-            fn = jax.jit(lambda s, p, q: render.render_batch(s, p, q, cam, chunk=chunk))
+            fn = jax.jit(lambda s, p, q: chunked_render(s, p, q, cam, chunk))
             t = time_fn(lambda: fn(scenes, cp, cq), reps=reps)
             fps = batch / t["median_s"]
             rays = fps * res * res
             tests = rays * (nb + nc + 2)
-            flops = tests * render.FLOPS_PER_TEST
-            rows.append({"res": res, "batch": batch, "frames_per_s": fps, "rays_per_s": rays,
-                         "ray_prim_tests_per_s": tests, "achieved_tflops": flops / 1e12,
-                         "frac_fp32_peak": (flops / peak) if peak else None,
-                         "compile_s": t["first_call_s"] - t["median_s"], "median_s": t["median_s"],
-                         "chunk": chunk, "boxes": nb, "cylinders": nc})
+            flops = rays * render.flops_per_ray(nb, nc)
+            rows.append(
+                {
+                    "res": res,
+                    "batch": batch,
+                    "frames_per_s": fps,
+                    "rays_per_s": rays,
+                    "ray_prim_tests_per_s": tests,
+                    "achieved_tflops": flops / 1e12,
+                    "frac_fp32_peak": (flops / peak) if peak else None,
+                    "compile_s": t["first_call_s"] - t["median_s"],
+                    "median_s": t["median_s"],
+                    "chunk": chunk,
+                    "boxes": nb,
+                    "cylinders": nc,
+                }
+            )
             print(rows[-1], flush=True)
     return rows
 
@@ -92,11 +112,16 @@ def mjx_ray_part(houses, poses, res: int, batch: int, reps: int) -> list[dict]:
     import mujoco
     from mujoco import mjx
 
-    from vln_jax.world import camera, mjcf, render
+    from vln_jax.world import camera, render
 
     cam = CameraConfig(width=res, height=res)
     scene0 = houses[0].to_arrays()
-    m = mujoco.MjModel.from_xml_string(mjcf.house_only_mjcf(scene0))
+    from vln_jax.world.export import house_mjcf
+
+    # the Go2 is in the model (MJX needs degrees of freedom); group 0 excludes it from the rays
+    # (mjx.ray indexes mat_rgba, so the model needs at least one material)
+    xml = house_mjcf(houses[0]).replace("<worldbody>", '<asset><material name="mjx_ray_pad"/></asset><worldbody>', 1)
+    m = mujoco.MjModel.from_xml_string(xml)
     mx = mjx.put_model(m)
     dx = mjx.forward(mx, mjx.make_data(mx))
     _, pose = env_batch(houses[:1], poses[:1], batch)
@@ -111,13 +136,25 @@ def mjx_ray_part(houses, poses, res: int, batch: int, reps: int) -> list[dict]:
 
     fn = jax.jit(jax.vmap(one_frame))
     t = time_fn(lambda: fn(cp, cq), reps=reps)
-    ours = jax.jit(lambda s, p, q: render.render_batch(s, p, q, cam, chunk=batch))
+    ours = jax.jit(lambda s, p, q: render.render_batch(s, p, q, cam))
     s1 = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (batch, *np.shape(x))), scene0)
     t2 = time_fn(lambda: ours(s1, cp, cq), reps=reps)
-    return [{"res": res, "batch": batch, "impl": "mjx.ray (depth only, one house)", "frames_per_s": batch / t["median_s"],
-             "geoms": int(m.ngeom)},
-            {"res": res, "batch": batch, "impl": "vln_jax render (rgb+depth+semantic, same house)",
-             "frames_per_s": batch / t2["median_s"], "geoms": int(m.ngeom)}]
+    return [
+        {
+            "res": res,
+            "batch": batch,
+            "impl": "mjx.ray (depth only, one house)",
+            "frames_per_s": batch / t["median_s"],
+            "geoms": int(m.ngeom),
+        },
+        {
+            "res": res,
+            "batch": batch,
+            "impl": "vln_jax render (rgb+depth+semantic, same house)",
+            "frames_per_s": batch / t2["median_s"],
+            "geoms": int(m.ngeom),
+        },
+    ]
 
 
 def physics_part(houses, poses, batches, proxies, n_ctrl: int, reps: int) -> list[dict]:
@@ -134,14 +171,17 @@ def physics_part(houses, poses, batches, proxies, n_ctrl: int, reps: int) -> lis
             boxes = jax.vmap(physics.collision_boxes)(scenes)
             t0 = time.perf_counter()
             data = jax.jit(jax.vmap(lambda xy, yaw: physics.reset_data(world, xy, yaw)))(
-                jnp.asarray(pose[:, :2], jnp.float32), jnp.asarray(pose[:, 2], jnp.float32))
+                jnp.asarray(pose[:, :2], jnp.float32), jnp.asarray(pose[:, 2], jnp.float32)
+            )
             jax.block_until_ready(data)
             reset_s = time.perf_counter() - t0
             ctrl = jnp.broadcast_to(jnp.asarray(robot.HOME_CTRL, jnp.float32), (batch, 12))
 
             def rollout(d, b, c):
                 def body(dd, _):
-                    return jax.vmap(lambda x, bb, cc: physics.control_step(world, x, cc, bb))(dd, b, c), None
+                    return jax.vmap(lambda x, bb, cc: physics.control_step(world, x, cc, bb))(
+                        dd, b, c
+                    ), None
 
                 d, _ = jax.lax.scan(body, d, None, length=n_ctrl)
                 return d
@@ -151,12 +191,21 @@ def physics_part(houses, poses, batches, proxies, n_ctrl: int, reps: int) -> lis
             steps = batch * n_ctrl * pcfg.substeps / t["median_s"]
             end = fn(data, boxes, ctrl)
             z = np.asarray(end.qpos[:, 2])
-            rows.append({"variant": "empty floor" if k == 0 else f"furnished, {k} proxies", "proxies": k,
-                         "batch": batch, "physics_steps_per_s": steps,
-                         "control_steps_per_s": steps / pcfg.substeps,
-                         "compile_s": t["first_call_s"] - t["median_s"], "reset_s": reset_s,
-                         "median_s": t["median_s"], "ncon": int(world.model.nconmax) if hasattr(world.model, "nconmax") else None,
-                         "trunk_z_min": float(z.min()), "nan": bool(np.isnan(z).any())})
+            rows.append(
+                {
+                    "variant": "empty floor" if k == 0 else f"furnished, {k} proxies",
+                    "proxies": k,
+                    "batch": batch,
+                    "physics_steps_per_s": steps,
+                    "control_steps_per_s": steps / pcfg.substeps,
+                    "compile_s": t["first_call_s"] - t["median_s"],
+                    "reset_s": reset_s,
+                    "median_s": t["median_s"],
+                    "ncon": int(world.model.nconmax) if hasattr(world.model, "nconmax") else None,
+                    "trunk_z_min": float(z.min()),
+                    "nan": bool(np.isnan(z).any()),
+                }
+            )
             print(rows[-1], flush=True)
     return rows
 
@@ -181,20 +230,44 @@ def main(argv: list[str] | None = None) -> None:
     print(f"generated {args.houses} houses in {gen_s:.1f} s", flush=True)
     payload = {"config": {"world": to_dict(cfg), "args": vars(args)}, "house_generation_s": gen_s}
     if args.part in ("render", "all"):
-        rows = render_part(houses, poses, ints(args.resolutions), ints(args.render_batches), args.reps)
-        print_table(rows, ["res", "batch", "frames_per_s", "ray_prim_tests_per_s", "achieved_tflops",
-                           "frac_fp32_peak", "compile_s"], "render")
+        rows = render_part(
+            houses, poses, ints(args.resolutions), ints(args.render_batches), args.reps
+        )
+        print_table(
+            rows,
+            [
+                "res",
+                "batch",
+                "frames_per_s",
+                "ray_prim_tests_per_s",
+                "achieved_tflops",
+                "frac_fp32_peak",
+                "compile_s",
+            ],
+            "render",
+        )
         payload["render"] = rows
         base = mjx_ray_part(houses, poses, 64, 256, args.reps)
-        print_table(base, ["impl", "res", "batch", "frames_per_s", "geoms"], "mjx.ray baseline (same run)")
+        print_table(
+            base, ["impl", "res", "batch", "frames_per_s", "geoms"], "mjx.ray baseline (same run)"
+        )
         payload["mjx_ray_baseline"] = base
         write_result("world_render", payload, args.out)
     if args.part in ("physics", "all"):
-        rows = physics_part(houses, poses, ints(args.physics_batches), ints(args.proxies), args.n_ctrl, args.reps)
-        print_table(rows, ["variant", "batch", "physics_steps_per_s", "compile_s", "trunk_z_min", "nan"], "physics")
+        rows = physics_part(
+            houses, poses, ints(args.physics_batches), ints(args.proxies), args.n_ctrl, args.reps
+        )
+        print_table(
+            rows,
+            ["variant", "batch", "physics_steps_per_s", "compile_s", "trunk_z_min", "nan"],
+            "physics",
+        )
         payload["physics"] = rows
         empty = {r["batch"]: r["physics_steps_per_s"] for r in rows if r["proxies"] == 0}
-        payload["furnished_over_empty"] = {f'{r["proxies"]}@{r["batch"]}': r["physics_steps_per_s"] / empty[r["batch"]]
-                                           for r in rows if r["proxies"] > 0 and r["batch"] in empty}
+        payload["furnished_over_empty"] = {
+            f"{r['proxies']}@{r['batch']}": r["physics_steps_per_s"] / empty[r["batch"]]
+            for r in rows
+            if r["proxies"] > 0 and r["batch"] in empty
+        }
         print("furnished / empty:", payload["furnished_over_empty"])
         write_result("world_physics", payload, args.out)

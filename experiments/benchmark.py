@@ -10,7 +10,9 @@ SUITES = ("world",)
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] not in SUITES:
-        sys.exit(f"usage: python -m experiments.benchmark {{{'|'.join(SUITES)}}} [flags]; got {argv[:1]}")
+        sys.exit(
+            f"usage: python -m experiments.benchmark {{{'|'.join(SUITES)}}} [flags]; got {argv[:1]}"
+        )
     if argv[0] == "world":
         from bench import world
 

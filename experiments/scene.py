@@ -23,11 +23,16 @@ from vln_jax.config import WorldConfig, apply_overrides, preset
 
 
 def parse(argv: list[str]) -> tuple[argparse.Namespace, WorldConfig]:
-    p = argparse.ArgumentParser(prog="python -m experiments.scene", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.scene",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--seed", type=int, default=3)
     p.add_argument("--out", required=True)
-    p.add_argument("--frames", type=int, default=0, help="rendered frames from random free-floor poses")
+    p.add_argument(
+        "--frames", type=int, default=0, help="rendered frames from random free-floor poses"
+    )
     p.add_argument("--preset", default="paper")
     args, rest = p.parse_known_args(argv)
     if args.frames < 0:

@@ -16,7 +16,10 @@ from vln_jax.config import (
 
 
 def test_overrides_both_syntaxes_and_types():
-    cfg = apply_overrides(preset("paper"), ["--camera.width", "64", "camera.mount=mast", "scene.room_types=bedroom,office"])
+    cfg = apply_overrides(
+        preset("paper"),
+        ["--camera.width", "64", "camera.mount=mast", "scene.room_types=bedroom,office"],
+    )
     assert cfg.camera.width == 64 and cfg.camera.mount == "mast"
     assert cfg.scene.room_types == ("bedroom", "office")
     assert preset("paper").camera.width == 224, "presets must not be mutated"

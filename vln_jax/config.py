@@ -41,7 +41,9 @@ def _check_int(obj: Any, name: str, lo: int, hi: int | None = None) -> None:
         raise ConfigError(f"{_prefix(obj)}{name}={v!r}: must be an integer {rng}")
 
 
-def _check_float(obj: Any, name: str, lo: float, hi: float | None = None, lo_open: bool = False) -> None:
+def _check_float(
+    obj: Any, name: str, lo: float, hi: float | None = None, lo_open: bool = False
+) -> None:
     v = getattr(obj, name)
     ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
     ok = ok and (v > lo if lo_open else v >= lo) and (hi is None or v <= hi)
@@ -92,10 +94,12 @@ class SceneConfig:
                 f"scene.max_rooms={self.max_rooms}: must be >= scene.min_rooms={self.min_rooms}"
             )
         if not self.room_types:
-            raise ConfigError("scene.room_types=(): must name at least one of " f"{list(ROOM_TYPES)}")
+            raise ConfigError(f"scene.room_types=(): must name at least one of {list(ROOM_TYPES)}")
         for t in self.room_types:
             if t not in ROOM_TYPES:
-                raise ConfigError(f"scene.room_types: unknown room type {t!r}; accepted: {list(ROOM_TYPES)}")
+                raise ConfigError(
+                    f"scene.room_types: unknown room type {t!r}; accepted: {list(ROOM_TYPES)}"
+                )
         _check_float(self, "min_room_side", 1.5, 10.0)
         _check_float(self, "room_area", 4.0, 100.0)
         _check_float(self, "wall_height", 1.0, 5.0)
@@ -308,7 +312,9 @@ def from_dict(cls: type, data: dict[str, Any]) -> Any:
         kwargs[f.name] = val
     unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
     if unknown:
-        raise ConfigError(f"{getattr(cls, 'SECTION', cls.__name__)}: unknown keys {sorted(unknown)}")
+        raise ConfigError(
+            f"{getattr(cls, 'SECTION', cls.__name__)}: unknown keys {sorted(unknown)}"
+        )
     return cls(**kwargs)
 
 

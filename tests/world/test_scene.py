@@ -60,7 +60,9 @@ def test_catalog_has_25_categories_with_own_shapes_palettes_and_portables():
         assert {p.kind for p in parts} <= {"box", "cyl"}
         assert c.palette, c.name
         shapes.add(tuple((p.kind, len(p.size)) for p in parts) + (c.builder.__name__,))
-    assert len({c.builder.__name__ for c in catalog.CATEGORIES}) >= 25, "too many categories share one shape"
+    assert len({c.builder.__name__ for c in catalog.CATEGORIES}) >= 25, (
+        "too many categories share one shape"
+    )
     assert sum(c.portable for c in catalog.CATEGORIES) >= 4
     # multi-part shapes: a table has a top and four legs, a bed a frame, mattress and headboard
     assert len(catalog.CATEGORY_BY_NAME["dining_table"].builder(1.5, 0.9, 0.75)) == 5
@@ -74,8 +76,12 @@ def test_objects_follow_room_rules_and_stay_inside_their_room(houses):
             room = h.rooms[o.room]
             assert room.type in cat.rooms, f"{o.name} in a {room.type}"
             x0, y0, x1, y1 = room.rect
-            assert x0 <= o.center[0] - o.half[0] + 1e-6 and o.center[0] + o.half[0] <= x1 + 1e-6, o.name
-            assert y0 <= o.center[1] - o.half[1] + 1e-6 and o.center[1] + o.half[1] <= y1 + 1e-6, o.name
+            assert x0 <= o.center[0] - o.half[0] + 1e-6 and o.center[0] + o.half[0] <= x1 + 1e-6, (
+                o.name
+            )
+            assert y0 <= o.center[1] - o.half[1] + 1e-6 and o.center[1] + o.half[1] <= y1 + 1e-6, (
+                o.name
+            )
         beds = [o for o in h.objects if o.category == "bed"]
         assert all(h.rooms[b.room].type == "bedroom" for b in beds)
 
@@ -84,8 +90,12 @@ def test_floor_standing_objects_do_not_overlap(houses):
     for h in houses:
         floor = [o for o in h.objects if o.center[2] - o.half[2] < 0.05]
         for a, b in itertools.combinations(floor, 2):
-            ox = min(a.center[0] + a.half[0], b.center[0] + b.half[0]) - max(a.center[0] - a.half[0], b.center[0] - b.half[0])
-            oy = min(a.center[1] + a.half[1], b.center[1] + b.half[1]) - max(a.center[1] - a.half[1], b.center[1] - b.half[1])
+            ox = min(a.center[0] + a.half[0], b.center[0] + b.half[0]) - max(
+                a.center[0] - a.half[0], b.center[0] - b.half[0]
+            )
+            oy = min(a.center[1] + a.half[1], b.center[1] + b.half[1]) - max(
+                a.center[1] - a.half[1], b.center[1] - b.half[1]
+            )
             assert ox <= 1e-6 or oy <= 1e-6, f"seed {h.seed}: {a.name} overlaps {b.name}"
 
 
@@ -116,11 +126,16 @@ def test_fixed_budget_stacks_and_rooms_look_different(houses):
     assert batch.cyl_center.shape == (len(houses), SceneConfig().max_cylinders, 3)
     a = arrays[1]
     n = int(a.room_mask.sum())
-    floors = {tuple(np.round(np.asarray(a.room_floor_rgb[i]), 2)) + (int(a.room_floor_pattern[i]),) for i in range(n)}
+    floors = {
+        tuple(np.round(np.asarray(a.room_floor_rgb[i]), 2)) + (int(a.room_floor_pattern[i]),)
+        for i in range(n)
+    }
     assert len(floors) > 1, "rooms of one house all look the same"
     # padded primitives are masked, sized zero and parked below the floor
     pad = ~np.asarray(a.box_mask)
-    assert np.all(np.asarray(a.box_half)[pad] == 0) and np.all(np.asarray(a.box_center)[pad, 2] < -50)
+    assert np.all(np.asarray(a.box_half)[pad] == 0) and np.all(
+        np.asarray(a.box_center)[pad, 2] < -50
+    )
 
 
 def test_budget_too_small_is_a_clear_error():
@@ -145,7 +160,9 @@ def test_bad_scene_config_names_the_field(kwargs, field):
 
 
 def test_restricted_room_types_are_respected():
-    cfg = dataclasses.replace(SceneConfig(), room_types=("bedroom", "office"), min_rooms=3, max_rooms=4)
+    cfg = dataclasses.replace(
+        SceneConfig(), room_types=("bedroom", "office"), min_rooms=3, max_rooms=4
+    )
     h = generate_house(2, cfg)
     assert {r.type for r in h.rooms} <= {"bedroom", "office"}
 

@@ -66,7 +66,10 @@ def _cabinet(w: float, d: float, h: float) -> list[Part]:
 
 
 def _dresser(w: float, d: float, h: float) -> list[Part]:
-    return [_box(0, 0, 0.0, w, d, h - 0.03, 0), _box(0, 0.01, h - 0.03, w + 0.02, d + 0.02, 0.03, 1)]
+    return [
+        _box(0, 0, 0.0, w, d, h - 0.03, 0),
+        _box(0, 0.01, h - 0.03, w + 0.02, d + 0.02, 0.03, 1),
+    ]
 
 
 def _desk(w: float, d: float, h: float) -> list[Part]:
@@ -238,8 +241,11 @@ def _vase(w: float, d: float, h: float) -> list[Part]:
 
 
 def _bench(w: float, d: float, h: float) -> list[Part]:
-    return [_box(0, 0, h - 0.05, w, d, 0.05, 0), _box(-w / 2 + 0.04, 0, 0.0, 0.08, d, h - 0.05, 2),
-            _box(w / 2 - 0.04, 0, 0.0, 0.08, d, h - 0.05, 2)]
+    return [
+        _box(0, 0, h - 0.05, w, d, 0.05, 0),
+        _box(-w / 2 + 0.04, 0, 0.0, 0.08, d, h - 0.05, 2),
+        _box(w / 2 - 0.04, 0, 0.0, 0.08, d, h - 0.05, 2),
+    ]
 
 
 def _shoe_rack(w: float, d: float, h: float) -> list[Part]:
@@ -274,48 +280,321 @@ class Category:
 
 
 _WOOD = ((0.55, 0.38, 0.22), (0.70, 0.52, 0.33), (0.40, 0.26, 0.15), (0.82, 0.70, 0.52))
-_FABRIC = ((0.25, 0.35, 0.55), (0.55, 0.20, 0.22), (0.35, 0.50, 0.35), (0.50, 0.50, 0.52), (0.75, 0.65, 0.45))
+_FABRIC = (
+    (0.25, 0.35, 0.55),
+    (0.55, 0.20, 0.22),
+    (0.35, 0.50, 0.35),
+    (0.50, 0.50, 0.52),
+    (0.75, 0.65, 0.45),
+)
 _WHITE = ((0.92, 0.92, 0.90), (0.85, 0.86, 0.88))
 _METAL = ((0.70, 0.72, 0.75), (0.35, 0.36, 0.38), (0.92, 0.92, 0.90))
-_BRIGHT = ((0.85, 0.15, 0.15), (0.15, 0.45, 0.85), (0.95, 0.75, 0.10), (0.20, 0.65, 0.30), (0.60, 0.25, 0.70))
+_BRIGHT = (
+    (0.85, 0.15, 0.15),
+    (0.15, 0.45, 0.85),
+    (0.95, 0.75, 0.10),
+    (0.20, 0.65, 0.30),
+    (0.60, 0.25, 0.70),
+)
 
 LIVING_DINING = ("living_room", "dining_room")
 
 CATEGORIES: tuple[Category, ...] = (
-    Category("bed", ("bedroom",), ((1.4, 1.8), (1.9, 2.1), (0.9, 1.1)), _WOOD, (0.93, 0.93, 0.95), _bed),
-    Category("nightstand", ("bedroom",), ((0.4, 0.5), (0.35, 0.45), (0.5, 0.6)), _WOOD, (0.9, 0.85, 0.7), _dresser, surface=True),
-    Category("wardrobe", ("bedroom", "hallway"), ((1.0, 1.6), (0.55, 0.6), (1.9, 2.1)), _WOOD + _WHITE, (0.8, 0.8, 0.8), _cabinet),
-    Category("dresser", ("bedroom",), ((0.8, 1.2), (0.45, 0.5), (0.8, 0.9)), _WOOD, (0.3, 0.2, 0.1), _dresser, surface=True),
-    Category("desk", ("office", "bedroom"), ((1.0, 1.4), (0.6, 0.7), (0.72, 0.76)), _WOOD + _WHITE, (0.3, 0.3, 0.3), _desk, surface=True),
-    Category("office_chair", ("office",), ((0.55, 0.6), (0.55, 0.6), (0.95, 1.1)), ((0.1, 0.1, 0.12), (0.2, 0.25, 0.4)), (0.3, 0.3, 0.3), _office_chair, placement="free"),
-    Category("bookshelf", ("office", "living_room", "bedroom"), ((0.8, 1.2), (0.3, 0.35), (1.6, 2.0)), _WOOD + _WHITE, (0.65, 0.2, 0.2), _bookshelf),
-    Category("sofa", ("living_room",), ((1.8, 2.4), (0.85, 0.95), (0.8, 0.9)), _FABRIC, (0.85, 0.8, 0.7), _sofa),
-    Category("armchair", ("living_room", "office"), ((0.8, 0.95), (0.8, 0.9), (0.8, 0.95)), _FABRIC, (0.85, 0.8, 0.7), _sofa, placement="free"),
-    Category("coffee_table", ("living_room",), ((0.9, 1.2), (0.5, 0.7), (0.4, 0.45)), _WOOD, (0.2, 0.2, 0.2), _table, placement="free", surface=True),
-    Category("tv_stand", ("living_room", "bedroom"), ((1.2, 1.6), (0.4, 0.45), (1.1, 1.3)), _WOOD + ((0.15, 0.15, 0.15),), (0.1, 0.1, 0.1), _tv_stand),
-    Category("dining_table", ("dining_room", "kitchen"), ((1.2, 1.8), (0.8, 1.0), (0.74, 0.78)), _WOOD + _WHITE, (0.3, 0.2, 0.1), _table, placement="free", surface=True),
-    Category("chair", ("dining_room", "kitchen", "bedroom"), ((0.42, 0.48), (0.42, 0.48), (0.85, 0.95)), _WOOD + _BRIGHT[:2], (0.3, 0.2, 0.1), _chair, placement="free"),
-    Category("kitchen_counter", ("kitchen", "laundry_room"), ((1.2, 2.4), (0.6, 0.65), (0.9, 0.92)), _WHITE + _WOOD[:2], (0.25, 0.25, 0.27), _counter, surface=True),
-    Category("fridge", ("kitchen",), ((0.6, 0.75), (0.65, 0.7), (1.7, 1.9)), _METAL, (0.8, 0.8, 0.82), _fridge),
-    Category("stove", ("kitchen",), ((0.6, 0.75), (0.6, 0.65), (0.88, 0.92)), _METAL, (0.7, 0.1, 0.1), _stove),
-    Category("sink", ("kitchen", "bathroom", "laundry_room"), ((0.6, 0.9), (0.45, 0.55), (0.85, 0.9)), _WHITE + _WOOD[:1], (0.75, 0.78, 0.8), _sink),
-    Category("toilet", ("bathroom",), ((0.38, 0.42), (0.65, 0.72), (0.75, 0.8)), _WHITE, (0.8, 0.8, 0.8), _toilet),
-    Category("bathtub", ("bathroom",), ((1.5, 1.7), (0.7, 0.8), (0.55, 0.6)), _WHITE, (0.45, 0.7, 0.9), _bathtub),
-    Category("shower", ("bathroom",), ((0.8, 0.9), (0.8, 0.9), (2.0, 2.1)), _WHITE, (0.7, 0.85, 0.9), _shower),
-    Category("washing_machine", ("laundry_room", "bathroom", "kitchen"), ((0.6, 0.6), (0.6, 0.62), (0.85, 0.85)), _WHITE, (0.2, 0.2, 0.2), _appliance),
-    Category("dryer", ("laundry_room",), ((0.6, 0.6), (0.6, 0.62), (0.85, 0.85)), _WHITE + _METAL[:1], (0.2, 0.2, 0.2), _appliance),
-    Category("laundry_basket", ("laundry_room", "bathroom", "bedroom"), ((0.4, 0.5), (0.4, 0.5), (0.45, 0.55)), ((0.85, 0.8, 0.65), (0.3, 0.5, 0.8), (0.9, 0.9, 0.9)), (0.7, 0.6, 0.4), _basket, placement="free", portable=True),
-    Category("plant", ROOM_TYPES, ((0.4, 0.6), (0.4, 0.6), (0.8, 1.5)), ((0.2, 0.55, 0.2), (0.3, 0.6, 0.25), (0.15, 0.45, 0.3)), (0.65, 0.35, 0.2), _plant, placement="free"),
-    Category("floor_lamp", ("living_room", "bedroom", "office"), ((0.35, 0.45), (0.35, 0.45), (1.5, 1.8)), ((0.95, 0.9, 0.75), (0.9, 0.9, 0.9), (0.8, 0.6, 0.4)), (0.2, 0.2, 0.2), _floor_lamp, placement="free"),
-    Category("trash_bin", ("kitchen", "bathroom", "office", "laundry_room"), ((0.3, 0.4), (0.3, 0.4), (0.45, 0.65)), _METAL + _BRIGHT[1:2], (0.2, 0.2, 0.2), _bin, placement="free"),
-    Category("bag", ("bedroom", "hallway", "living_room", "kitchen"), ((0.35, 0.5), (0.2, 0.3), (0.3, 0.45)), _BRIGHT + ((0.45, 0.3, 0.2),), (0.15, 0.15, 0.15), _bag, placement="free", portable=True, on_surface=True),
-    Category("backpack", ("bedroom", "hallway", "office"), ((0.3, 0.38), (0.2, 0.28), (0.42, 0.5)), _BRIGHT, (0.15, 0.15, 0.15), _backpack, placement="free", portable=True),
-    Category("box", ROOM_TYPES, ((0.3, 0.6), (0.3, 0.5), (0.25, 0.45)), ((0.72, 0.55, 0.35), (0.78, 0.62, 0.42)), (0.85, 0.8, 0.6), _carton, placement="free", portable=True, on_surface=True),
-    Category("vase", LIVING_DINING + ("hallway", "office"), ((0.15, 0.25), (0.15, 0.25), (0.3, 0.5)), _BRIGHT + _WHITE[:1], (0.2, 0.5, 0.2), _vase, placement="free", portable=True, on_surface=True),
-    Category("side_table", ("living_room", "bedroom", "hallway"), ((0.45, 0.6), (0.45, 0.6), (0.5, 0.6)), _WOOD + _WHITE[:1], (0.2, 0.2, 0.2), _table, surface=True),
-    Category("bench", ("hallway", "dining_room"), ((1.0, 1.4), (0.35, 0.4), (0.45, 0.48)), _WOOD, (0.2, 0.2, 0.2), _bench),
-    Category("shoe_rack", ("hallway",), ((0.6, 0.9), (0.3, 0.35), (0.5, 0.6)), _WOOD + _WHITE[:1], (0.3, 0.3, 0.3), _shoe_rack),
-    Category("coat_rack", ("hallway",), ((0.45, 0.5), (0.45, 0.5), (1.7, 1.8)), ((0.35, 0.25, 0.15),), (0.35, 0.4, 0.55), _coat_rack),
+    Category(
+        "bed", ("bedroom",), ((1.4, 1.8), (1.9, 2.1), (0.9, 1.1)), _WOOD, (0.93, 0.93, 0.95), _bed
+    ),
+    Category(
+        "nightstand",
+        ("bedroom",),
+        ((0.4, 0.5), (0.35, 0.45), (0.5, 0.6)),
+        _WOOD,
+        (0.9, 0.85, 0.7),
+        _dresser,
+        surface=True,
+    ),
+    Category(
+        "wardrobe",
+        ("bedroom", "hallway"),
+        ((1.0, 1.6), (0.55, 0.6), (1.9, 2.1)),
+        _WOOD + _WHITE,
+        (0.8, 0.8, 0.8),
+        _cabinet,
+    ),
+    Category(
+        "dresser",
+        ("bedroom",),
+        ((0.8, 1.2), (0.45, 0.5), (0.8, 0.9)),
+        _WOOD,
+        (0.3, 0.2, 0.1),
+        _dresser,
+        surface=True,
+    ),
+    Category(
+        "desk",
+        ("office", "bedroom"),
+        ((1.0, 1.4), (0.6, 0.7), (0.72, 0.76)),
+        _WOOD + _WHITE,
+        (0.3, 0.3, 0.3),
+        _desk,
+        surface=True,
+    ),
+    Category(
+        "office_chair",
+        ("office",),
+        ((0.55, 0.6), (0.55, 0.6), (0.95, 1.1)),
+        ((0.1, 0.1, 0.12), (0.2, 0.25, 0.4)),
+        (0.3, 0.3, 0.3),
+        _office_chair,
+        placement="free",
+    ),
+    Category(
+        "bookshelf",
+        ("office", "living_room", "bedroom"),
+        ((0.8, 1.2), (0.3, 0.35), (1.6, 2.0)),
+        _WOOD + _WHITE,
+        (0.65, 0.2, 0.2),
+        _bookshelf,
+    ),
+    Category(
+        "sofa",
+        ("living_room",),
+        ((1.8, 2.4), (0.85, 0.95), (0.8, 0.9)),
+        _FABRIC,
+        (0.85, 0.8, 0.7),
+        _sofa,
+    ),
+    Category(
+        "armchair",
+        ("living_room", "office"),
+        ((0.8, 0.95), (0.8, 0.9), (0.8, 0.95)),
+        _FABRIC,
+        (0.85, 0.8, 0.7),
+        _sofa,
+        placement="free",
+    ),
+    Category(
+        "coffee_table",
+        ("living_room",),
+        ((0.9, 1.2), (0.5, 0.7), (0.4, 0.45)),
+        _WOOD,
+        (0.2, 0.2, 0.2),
+        _table,
+        placement="free",
+        surface=True,
+    ),
+    Category(
+        "tv_stand",
+        ("living_room", "bedroom"),
+        ((1.2, 1.6), (0.4, 0.45), (1.1, 1.3)),
+        _WOOD + ((0.15, 0.15, 0.15),),
+        (0.1, 0.1, 0.1),
+        _tv_stand,
+    ),
+    Category(
+        "dining_table",
+        ("dining_room", "kitchen"),
+        ((1.2, 1.8), (0.8, 1.0), (0.74, 0.78)),
+        _WOOD + _WHITE,
+        (0.3, 0.2, 0.1),
+        _table,
+        placement="free",
+        surface=True,
+    ),
+    Category(
+        "chair",
+        ("dining_room", "kitchen", "bedroom"),
+        ((0.42, 0.48), (0.42, 0.48), (0.85, 0.95)),
+        _WOOD + _BRIGHT[:2],
+        (0.3, 0.2, 0.1),
+        _chair,
+        placement="free",
+    ),
+    Category(
+        "kitchen_counter",
+        ("kitchen", "laundry_room"),
+        ((1.2, 2.4), (0.6, 0.65), (0.9, 0.92)),
+        _WHITE + _WOOD[:2],
+        (0.25, 0.25, 0.27),
+        _counter,
+        surface=True,
+    ),
+    Category(
+        "fridge",
+        ("kitchen",),
+        ((0.6, 0.75), (0.65, 0.7), (1.7, 1.9)),
+        _METAL,
+        (0.8, 0.8, 0.82),
+        _fridge,
+    ),
+    Category(
+        "stove",
+        ("kitchen",),
+        ((0.6, 0.75), (0.6, 0.65), (0.88, 0.92)),
+        _METAL,
+        (0.7, 0.1, 0.1),
+        _stove,
+    ),
+    Category(
+        "sink",
+        ("kitchen", "bathroom", "laundry_room"),
+        ((0.6, 0.9), (0.45, 0.55), (0.85, 0.9)),
+        _WHITE + _WOOD[:1],
+        (0.75, 0.78, 0.8),
+        _sink,
+    ),
+    Category(
+        "toilet",
+        ("bathroom",),
+        ((0.38, 0.42), (0.65, 0.72), (0.75, 0.8)),
+        _WHITE,
+        (0.8, 0.8, 0.8),
+        _toilet,
+    ),
+    Category(
+        "bathtub",
+        ("bathroom",),
+        ((1.5, 1.7), (0.7, 0.8), (0.55, 0.6)),
+        _WHITE,
+        (0.45, 0.7, 0.9),
+        _bathtub,
+    ),
+    Category(
+        "shower",
+        ("bathroom",),
+        ((0.8, 0.9), (0.8, 0.9), (2.0, 2.1)),
+        _WHITE,
+        (0.7, 0.85, 0.9),
+        _shower,
+    ),
+    Category(
+        "washing_machine",
+        ("laundry_room", "bathroom", "kitchen"),
+        ((0.6, 0.6), (0.6, 0.62), (0.85, 0.85)),
+        _WHITE,
+        (0.2, 0.2, 0.2),
+        _appliance,
+    ),
+    Category(
+        "dryer",
+        ("laundry_room",),
+        ((0.6, 0.6), (0.6, 0.62), (0.85, 0.85)),
+        _WHITE + _METAL[:1],
+        (0.2, 0.2, 0.2),
+        _appliance,
+    ),
+    Category(
+        "laundry_basket",
+        ("laundry_room", "bathroom", "bedroom"),
+        ((0.4, 0.5), (0.4, 0.5), (0.45, 0.55)),
+        ((0.85, 0.8, 0.65), (0.3, 0.5, 0.8), (0.9, 0.9, 0.9)),
+        (0.7, 0.6, 0.4),
+        _basket,
+        placement="free",
+        portable=True,
+    ),
+    Category(
+        "plant",
+        ROOM_TYPES,
+        ((0.4, 0.6), (0.4, 0.6), (0.8, 1.5)),
+        ((0.2, 0.55, 0.2), (0.3, 0.6, 0.25), (0.15, 0.45, 0.3)),
+        (0.65, 0.35, 0.2),
+        _plant,
+        placement="free",
+    ),
+    Category(
+        "floor_lamp",
+        ("living_room", "bedroom", "office"),
+        ((0.35, 0.45), (0.35, 0.45), (1.5, 1.8)),
+        ((0.95, 0.9, 0.75), (0.9, 0.9, 0.9), (0.8, 0.6, 0.4)),
+        (0.2, 0.2, 0.2),
+        _floor_lamp,
+        placement="free",
+    ),
+    Category(
+        "trash_bin",
+        ("kitchen", "bathroom", "office", "laundry_room"),
+        ((0.3, 0.4), (0.3, 0.4), (0.45, 0.65)),
+        _METAL + _BRIGHT[1:2],
+        (0.2, 0.2, 0.2),
+        _bin,
+        placement="free",
+    ),
+    Category(
+        "bag",
+        ("bedroom", "hallway", "living_room", "kitchen"),
+        ((0.35, 0.5), (0.2, 0.3), (0.3, 0.45)),
+        _BRIGHT + ((0.45, 0.3, 0.2),),
+        (0.15, 0.15, 0.15),
+        _bag,
+        placement="free",
+        portable=True,
+        on_surface=True,
+    ),
+    Category(
+        "backpack",
+        ("bedroom", "hallway", "office"),
+        ((0.3, 0.38), (0.2, 0.28), (0.42, 0.5)),
+        _BRIGHT,
+        (0.15, 0.15, 0.15),
+        _backpack,
+        placement="free",
+        portable=True,
+    ),
+    Category(
+        "box",
+        ROOM_TYPES,
+        ((0.3, 0.6), (0.3, 0.5), (0.25, 0.45)),
+        ((0.72, 0.55, 0.35), (0.78, 0.62, 0.42)),
+        (0.85, 0.8, 0.6),
+        _carton,
+        placement="free",
+        portable=True,
+        on_surface=True,
+    ),
+    Category(
+        "vase",
+        LIVING_DINING + ("hallway", "office"),
+        ((0.15, 0.25), (0.15, 0.25), (0.3, 0.5)),
+        _BRIGHT + _WHITE[:1],
+        (0.2, 0.5, 0.2),
+        _vase,
+        placement="free",
+        portable=True,
+        on_surface=True,
+    ),
+    Category(
+        "side_table",
+        ("living_room", "bedroom", "hallway"),
+        ((0.45, 0.6), (0.45, 0.6), (0.5, 0.6)),
+        _WOOD + _WHITE[:1],
+        (0.2, 0.2, 0.2),
+        _table,
+        surface=True,
+    ),
+    Category(
+        "bench",
+        ("hallway", "dining_room"),
+        ((1.0, 1.4), (0.35, 0.4), (0.45, 0.48)),
+        _WOOD,
+        (0.2, 0.2, 0.2),
+        _bench,
+    ),
+    Category(
+        "shoe_rack",
+        ("hallway",),
+        ((0.6, 0.9), (0.3, 0.35), (0.5, 0.6)),
+        _WOOD + _WHITE[:1],
+        (0.3, 0.3, 0.3),
+        _shoe_rack,
+    ),
+    Category(
+        "coat_rack",
+        ("hallway",),
+        ((0.45, 0.5), (0.45, 0.5), (1.7, 1.8)),
+        ((0.35, 0.25, 0.15),),
+        (0.35, 0.4, 0.55),
+        _coat_rack,
+    ),
 )
 
 CATEGORY_NAMES: tuple[str, ...] = STRUCTURAL + tuple(c.name for c in CATEGORIES)
@@ -334,7 +613,8 @@ REQUIRED: dict[str, tuple[str, ...]] = {
     "laundry_room": ("washing_machine",),
 }
 ROOM_POOL: dict[str, tuple[str, ...]] = {
-    rt: tuple(c.name for c in CATEGORIES if rt in c.rooms and c.name not in REQUIRED[rt]) for rt in ROOM_TYPES
+    rt: tuple(c.name for c in CATEGORIES if rt in c.rooms and c.name not in REQUIRED[rt])
+    for rt in ROOM_TYPES
 }
 
 # Floors and walls: room-type dependent (colour choices, pattern id from scene_arrays).

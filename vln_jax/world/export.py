@@ -86,7 +86,13 @@ def write_scene(seed: int, cfg: WorldConfig, out: str, n_frames: int = 0) -> dic
     with open(tmp, "w") as f:
         json.dump(spec, f, indent=1)
     os.replace(tmp, spec_path)
-    return {"mjcf": mjcf_path, "map": map_path, "spec": spec_path, "frames": len(frames), "house": house}
+    return {
+        "mjcf": mjcf_path,
+        "map": map_path,
+        "spec": spec_path,
+        "frames": len(frames),
+        "house": house,
+    }
 
 
 def render_frames(house: House, cfg: WorldConfig, poses: np.ndarray, out: str) -> list[dict]:
@@ -98,29 +104,55 @@ def render_frames(house: House, cfg: WorldConfig, poses: np.ndarray, out: str) -
     fdir = os.path.join(out, "frames")
     os.makedirs(fdir, exist_ok=True)
     scene = house.to_arrays()
-    trunk_pos = np.concatenate([poses[:, :2], np.full((len(poses), 1), robot.STANDING_HEIGHT)], axis=1)
+    trunk_pos = np.concatenate(
+        [poses[:, :2], np.full((len(poses), 1), robot.STANDING_HEIGHT)], axis=1
+    )
     trunk_quat = np.stack([yaw_quat(y) for y in poses[:, 2]])
-    cam = jax.vmap(lambda p, q: camera.camera_pose(p, q, cfg.camera.mount))(jnp.asarray(trunk_pos), jnp.asarray(trunk_quat))
-    frames = render.render_checked_batch(scene, np.asarray(cam[0]), np.asarray(cam[1]), cfg.camera)
+    cam = jax.vmap(lambda p, q: camera.camera_pose(p, q, cfg.camera.mount))(
+        jnp.asarray(trunk_pos), jnp.asarray(trunk_quat)
+    )
+    scenes = jax.tree.map(
+        lambda x: np.broadcast_to(np.asarray(x), (len(poses), *np.shape(x))), scene
+    )
+    frames = render.render_checked(scenes, np.asarray(cam[0]), np.asarray(cam[1]), cfg.camera)
     intr = camera.intrinsics(cfg.camera)
     records = []
     for k in range(len(poses)):
         rgb = np.asarray(frames.rgb[k])
         depth = np.asarray(frames.depth[k], dtype=np.float32)
         sem = np.asarray(frames.semantic[k], dtype=np.int32)
-        names = {"rgb": f"frames/rgb_{k}.png", "depth": f"frames/depth_{k}.npy",
-                 "semantic": f"frames/semantic_{k}.npy", "semantic_png": f"frames/semantic_{k}.png"}
+        names = {
+            "rgb": f"frames/rgb_{k}.png",
+            "depth": f"frames/depth_{k}.npy",
+            "semantic": f"frames/semantic_{k}.npy",
+            "semantic_png": f"frames/semantic_{k}.png",
+        }
         cv2.imwrite(os.path.join(out, names["rgb"]), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         np.save(os.path.join(out, names["depth"]), depth)
         np.save(os.path.join(out, names["semantic"]), sem)
-        cv2.imwrite(os.path.join(out, names["semantic_png"]), cv2.cvtColor(semantic_palette(sem[..., 1]), cv2.COLOR_RGB2BGR))
-        records.append({
-            "index": k,
-            "files": names,
-            "trunk_pose": {"position": trunk_pos[k].tolist(), "quat_wxyz": trunk_quat[k].tolist()},
-            "camera_pose": {"position": np.asarray(cam[0][k]).tolist(), "quat_wxyz": np.asarray(cam[1][k]).tolist(),
-                            "frame": "world; camera x forward (optical axis), y left, z up"},
-            "intrinsics": intr,
-            "depth_stats": {"min": float(depth.min()), "max": float(depth.max()), "mean": float(depth.mean())},
-        })
+        cv2.imwrite(
+            os.path.join(out, names["semantic_png"]),
+            cv2.cvtColor(semantic_palette(sem[..., 1]), cv2.COLOR_RGB2BGR),
+        )
+        records.append(
+            {
+                "index": k,
+                "files": names,
+                "trunk_pose": {
+                    "position": trunk_pos[k].tolist(),
+                    "quat_wxyz": trunk_quat[k].tolist(),
+                },
+                "camera_pose": {
+                    "position": np.asarray(cam[0][k]).tolist(),
+                    "quat_wxyz": np.asarray(cam[1][k]).tolist(),
+                    "frame": "world; camera x forward (optical axis), y left, z up",
+                },
+                "intrinsics": intr,
+                "depth_stats": {
+                    "min": float(depth.min()),
+                    "max": float(depth.max()),
+                    "mean": float(depth.mean()),
+                },
+            }
+        )
     return records

@@ -8,8 +8,8 @@ whatever the house holds, so the compile time and the step cost do not grow with
 (MJX evaluates every candidate pair every step). Cylinders collide as their bounding boxes.
 ``benchmark world`` measures this against putting every house geom into the model.
 
-Collision bits: feet contype 1, body spheres contype 2 (robot.py); floor conaffinity 3,
-proxies conaffinity 2, so feet touch only the floor and body spheres touch floor and house.
+Collision bits: feet contype 3, body spheres contype 2 (robot.py); floor conaffinity 3,
+proxies conaffinity 2, so every robot sphere touches the floor and the house, never itself.
 """
 
 from __future__ import annotations
@@ -59,8 +59,10 @@ def proxy_geoms_xml(k: int) -> list[str]:
 
 
 def world_xml(cfg: PhysicsConfig, extra_worldbody: list[str] | None = None) -> str:
-    opt = (f'<option timestep="{cfg.timestep}" iterations="{cfg.solver_iterations}" '
-           f'ls_iterations="{cfg.ls_iterations}"/>')
+    opt = (
+        f'<option timestep="{cfg.timestep}" iterations="{cfg.solver_iterations}" '
+        f'ls_iterations="{cfg.ls_iterations}"/>'
+    )
     return robot.go2_world_xml(
         extra_worldbody=proxy_geoms_xml(cfg.n_proxies) + list(extra_worldbody or []),
         floor=True,
@@ -71,8 +73,13 @@ def world_xml(cfg: PhysicsConfig, extra_worldbody: list[str] | None = None) -> s
 def make_world(cfg: PhysicsConfig | None = None, extra_worldbody: list[str] | None = None) -> World:
     cfg = cfg or PhysicsConfig()
     mj_model = mujoco.MjModel.from_xml_string(world_xml(cfg, extra_worldbody))
-    ids = np.array([mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, f"{PROXY_PREFIX}{i}")
-                    for i in range(cfg.n_proxies)], dtype=np.int32)
+    ids = np.array(
+        [
+            mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, f"{PROXY_PREFIX}{i}")
+            for i in range(cfg.n_proxies)
+        ],
+        dtype=np.int32,
+    )
     return World(mj_model, mjx.put_model(mj_model), ids, cfg)
 
 

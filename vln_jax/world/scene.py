@@ -172,7 +172,10 @@ def _floor_plan(n: int, cfg: SceneConfig, rng: np.random.Generator) -> tuple[Rec
                 carve = False
     target = n - 1 if carve else n
     while len(leaves) < target:
-        order = sorted(range(len(leaves)), key=lambda i: -(leaves[i][2] - leaves[i][0]) * (leaves[i][3] - leaves[i][1]))
+        order = sorted(
+            range(len(leaves)),
+            key=lambda i: -(leaves[i][2] - leaves[i][0]) * (leaves[i][3] - leaves[i][1]),
+        )
         for i in order:
             parts = _split(leaves[i], rng, cfg.min_room_side)
             if parts is not None:
@@ -186,7 +189,9 @@ def _floor_plan(n: int, cfg: SceneConfig, rng: np.random.Generator) -> tuple[Rec
     return bounds, leaves, hallway
 
 
-def _assign_types(rects: list[Rect], hallway: int, cfg: SceneConfig, rng: np.random.Generator) -> list[str]:
+def _assign_types(
+    rects: list[Rect], hallway: int, cfg: SceneConfig, rng: np.random.Generator
+) -> list[str]:
     allowed = [t for t in cfg.room_types if t != "hallway"] or list(cfg.room_types)
     tail = list(_TYPE_TAIL)
     rng.shuffle(tail)
@@ -206,7 +211,9 @@ def _assign_types(rects: list[Rect], hallway: int, cfg: SceneConfig, rng: np.ran
     return types
 
 
-def _adjacency(rects: list[Rect], min_overlap: float) -> list[tuple[int, int, str, float, float, float]]:
+def _adjacency(
+    rects: list[Rect], min_overlap: float
+) -> list[tuple[int, int, str, float, float, float]]:
     """Shared walls long enough for a door: (a, b, axis, coord, lo, hi)."""
     out = []
     eps = 1e-6
@@ -261,8 +268,12 @@ def _doors(
     doors = []
     for k in sorted(chosen):
         a, b, axis, coord, lo, hi = cands[k]
-        mid = _snap(rng.uniform(lo + margin + cfg.door_width / 2, hi - margin - cfg.door_width / 2), 0.05)
-        doors.append(Door((a, b), axis, coord, (mid - cfg.door_width / 2, mid + cfg.door_width / 2)))
+        mid = _snap(
+            rng.uniform(lo + margin + cfg.door_width / 2, hi - margin - cfg.door_width / 2), 0.05
+        )
+        doors.append(
+            Door((a, b), axis, coord, (mid - cfg.door_width / 2, mid + cfg.door_width / 2))
+        )
     return doors
 
 
@@ -276,7 +287,9 @@ def _union(intervals: list[tuple[float, float]]) -> list[tuple[float, float]]:
     return [(a, b) for a, b in out]
 
 
-def _subtract(intervals: list[tuple[float, float]], holes: list[tuple[float, float]]) -> list[tuple[float, float, bool, bool]]:
+def _subtract(
+    intervals: list[tuple[float, float]], holes: list[tuple[float, float]]
+) -> list[tuple[float, float, bool, bool]]:
     """Interval pieces with flags telling whether each end is an original end (not a hole)."""
     pieces = []
     for lo, hi in intervals:
@@ -338,9 +351,18 @@ def _rotate(x: float, y: float, k: int) -> tuple[float, float]:
     return x, y
 
 
-def _build_parts(cat: Category, w: float, d: float, h: float, k: int, origin: tuple[float, float, float],
-                 rng: np.random.Generator) -> tuple[Primitive, ...]:
-    main = np.asarray(cat.palette[int(rng.integers(len(cat.palette)))]) + rng.uniform(-0.04, 0.04, 3)
+def _build_parts(
+    cat: Category,
+    w: float,
+    d: float,
+    h: float,
+    k: int,
+    origin: tuple[float, float, float],
+    rng: np.random.Generator,
+) -> tuple[Primitive, ...]:
+    main = np.asarray(cat.palette[int(rng.integers(len(cat.palette)))]) + rng.uniform(
+        -0.04, 0.04, 3
+    )
     main = np.clip(main, 0.0, 1.0)
     tones = (tuple(main), cat.secondary, tuple(np.clip(main * 0.45, 0, 1)))
     prims = []
@@ -352,12 +374,20 @@ def _build_parts(cat: Category, w: float, d: float, h: float, k: int, origin: tu
             size = (hy, hx, hz) if k % 2 else (hx, hy, hz)
         else:
             size = p.size
-        prims.append(Primitive(p.kind, tuple(float(v) for v in c), tuple(float(v) for v in size),
-                               tuple(float(v) for v in tones[p.tone])))
+        prims.append(
+            Primitive(
+                p.kind,
+                tuple(float(v) for v in c),
+                tuple(float(v) for v in size),
+                tuple(float(v) for v in tones[p.tone]),
+            )
+        )
     return tuple(prims)
 
 
-def _bbox(prims: tuple[Primitive, ...]) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+def _bbox(
+    prims: tuple[Primitive, ...],
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
     for p in prims:
@@ -385,8 +415,16 @@ def _door_zones(room: int, rect: Rect, doors: list[Door]) -> list[Rect]:
     return zones
 
 
-def _choose_categories(room_type: str, area: float, cfg: SceneConfig, rng: np.random.Generator) -> list[str]:
-    n = int(np.clip(round(area / 5.0) + int(rng.integers(-1, 2)), cfg.min_objects_per_room, cfg.max_objects_per_room))
+def _choose_categories(
+    room_type: str, area: float, cfg: SceneConfig, rng: np.random.Generator
+) -> list[str]:
+    n = int(
+        np.clip(
+            round(area / 5.0) + int(rng.integers(-1, 2)),
+            cfg.min_objects_per_room,
+            cfg.max_objects_per_room,
+        )
+    )
     names = list(catalog.REQUIRED[room_type])[:n]
     pool = list(catalog.ROOM_POOL[room_type])
     rng.shuffle(pool)
@@ -409,13 +447,20 @@ class _Placer:
     def fits_budget(self, prims: tuple[Primitive, ...]) -> bool:
         nb = sum(p.kind == "box" for p in prims)
         nc = len(prims) - nb
-        return (self.n_box + nb <= self.box_budget and self.n_cyl + nc <= self.cyl_budget
-                and len(self.objects) < self.cfg.max_objects)
+        return (
+            self.n_box + nb <= self.box_budget
+            and self.n_cyl + nc <= self.cyl_budget
+            and len(self.objects) < self.cfg.max_objects
+        )
 
-    def add(self, name: str, cat: Category, room: Room, prims: tuple[Primitive, ...], k: int, fp: Rect) -> None:
+    def add(
+        self, name: str, cat: Category, room: Room, prims: tuple[Primitive, ...], k: int, fp: Rect
+    ) -> None:
         center, half = _bbox(prims)
         oid = len(self.objects)
-        self.objects.append(Obj(oid, f"{name}_{oid}", name, room.id, center, half, k, cat.portable, prims))
+        self.objects.append(
+            Obj(oid, f"{name}_{oid}", name, room.id, center, half, k, cat.portable, prims)
+        )
         self.footprints.append(fp)
         nb = sum(p.kind == "box" for p in prims)
         self.n_box += nb
@@ -431,7 +476,9 @@ class _Placer:
             self._place_one(name, cat, room, inner, zones)
 
     def _surface_spot(self, room: Room, w: float, d: float) -> tuple[float, float, float] | None:
-        tops = [o for o in self.objects if o.room == room.id and CATEGORY_BY_NAME[o.category].surface]
+        tops = [
+            o for o in self.objects if o.room == room.id and CATEGORY_BY_NAME[o.category].surface
+        ]
         if not tops:
             return None
         o = tops[int(self.rng.integers(len(tops)))]
@@ -443,7 +490,9 @@ class _Placer:
         y = self.rng.uniform(cy - hy + d / 2 + 0.05, cy + hy - d / 2 - 0.05)
         return float(x), float(y), float(cz + hz)
 
-    def _place_one(self, name: str, cat: Category, room: Room, inner: Rect, zones: list[Rect]) -> None:
+    def _place_one(
+        self, name: str, cat: Category, room: Room, inner: Rect, zones: list[Rect]
+    ) -> None:
         rng = self.rng
         w, d, h = (float(rng.uniform(lo, hi)) for lo, hi in cat.size)
         ix0, iy0, ix1, iy1 = inner
@@ -483,10 +532,18 @@ class _Placer:
                 grown = (fp[0] - SPACING, fp[1] - SPACING, fp[2] + SPACING, fp[3] + SPACING)
                 if any(_overlap(grown, z) for z in zones):
                     continue
-                if any(_overlap(grown, o) for o, ob in zip(self.footprints, self.objects) if ob.center[2] - ob.half[2] < 0.05):
+                if any(
+                    _overlap(grown, o)
+                    for o, ob in zip(self.footprints, self.objects)
+                    if ob.center[2] - ob.half[2] < 0.05
+                ):
                     continue
             else:
-                if any(_overlap(fp, o) for o, ob in zip(self.footprints, self.objects) if ob.center[2] - ob.half[2] > 0.05):
+                if any(
+                    _overlap(fp, o)
+                    for o, ob in zip(self.footprints, self.objects)
+                    if ob.center[2] - ob.half[2] > 0.05
+                ):
                     continue
             prims = _build_parts(cat, w, d, h, k, (float(cx), float(cy), z0), rng)
             if not self.fits_budget(prims):
@@ -521,7 +578,9 @@ def _cell_xy(origin: np.ndarray, geo: GeodesicConfig) -> np.ndarray:
     return np.stack([gx, gy], -1)
 
 
-def reachability_report(house: House, geo: GeodesicConfig) -> tuple[np.ndarray, list[bool], list[bool]]:
+def reachability_report(
+    house: House, geo: GeodesicConfig
+) -> tuple[np.ndarray, list[bool], list[bool]]:
     """(reachable [G, G], room reachable per room, object reachable within 1 m per object)."""
     from vln_jax.world.geodesic import occupancy_grid  # jax import deferred
 
@@ -529,7 +588,10 @@ def reachability_report(house: House, geo: GeodesicConfig) -> tuple[np.ndarray, 
     free, origin = np.asarray(grid.free), np.asarray(grid.origin)
     xy = _cell_xy(origin, geo)
     in_room = [
-        (xy[..., 0] > r.rect[0]) & (xy[..., 0] < r.rect[2]) & (xy[..., 1] > r.rect[1]) & (xy[..., 1] < r.rect[3])
+        (xy[..., 0] > r.rect[0])
+        & (xy[..., 0] < r.rect[2])
+        & (xy[..., 1] > r.rect[1])
+        & (xy[..., 1] < r.rect[3])
         for r in house.rooms
     ]
     biggest = max(range(len(house.rooms)), key=lambda i: (free & in_room[i]).sum())
@@ -551,12 +613,20 @@ def reachability_report(house: House, geo: GeodesicConfig) -> tuple[np.ndarray, 
 def _styles(room_type: str, rng: np.random.Generator) -> tuple:
     fc, fp = catalog.FLOOR_STYLE[room_type]
     wc, wp = catalog.WALL_STYLE[room_type]
-    j = lambda c: tuple(float(v) for v in np.clip(np.asarray(c) + rng.uniform(-0.03, 0.03, 3), 0, 1))
-    return (j(fc[int(rng.integers(len(fc)))]), int(fp[int(rng.integers(len(fp)))]),
-            j(wc[int(rng.integers(len(wc)))]), int(wp[int(rng.integers(len(wp)))]))
+    j = lambda c: tuple(
+        float(v) for v in np.clip(np.asarray(c) + rng.uniform(-0.03, 0.03, 3), 0, 1)
+    )
+    return (
+        j(fc[int(rng.integers(len(fc)))]),
+        int(fp[int(rng.integers(len(fp)))]),
+        j(wc[int(rng.integers(len(wc)))]),
+        int(wp[int(rng.integers(len(wp)))]),
+    )
 
 
-def generate_house(seed: int, cfg: SceneConfig | None = None, geo: GeodesicConfig | None = None) -> House:
+def generate_house(
+    seed: int, cfg: SceneConfig | None = None, geo: GeodesicConfig | None = None
+) -> House:
     """Deterministic: the same seed and configs always give the same house."""
     cfg = cfg or SceneConfig()
     geo = geo or GeodesicConfig()
@@ -574,25 +644,41 @@ def generate_house(seed: int, cfg: SceneConfig | None = None, geo: GeodesicConfi
             continue
         break
     else:
-        raise ConfigError(f"scene: could not lay out a house with {cfg.min_rooms}-{cfg.max_rooms} rooms "
-                          f"of min side {cfg.min_room_side} m; lower scene.min_room_side or raise scene.room_area")
+        raise ConfigError(
+            f"scene: could not lay out a house with {cfg.min_rooms}-{cfg.max_rooms} rooms "
+            f"of min side {cfg.min_room_side} m; lower scene.min_room_side or raise scene.room_area"
+        )
     span = max(bounds[2] - bounds[0], bounds[3] - bounds[1])
     if span + 2 * geo.clearance > geo.grid_size * geo.cell_size:
-        raise ConfigError(f"geodesic.grid_size={geo.grid_size}: the grid ({geo.grid_size * geo.cell_size:.1f} m) "
-                          f"is smaller than this house ({span:.1f} m); raise geodesic.grid_size or cell_size")
+        raise ConfigError(
+            f"geodesic.grid_size={geo.grid_size}: the grid ({geo.grid_size * geo.cell_size:.1f} m) "
+            f"is smaller than this house ({span:.1f} m); raise geodesic.grid_size or cell_size"
+        )
     counts: dict[str, int] = {}
     rooms = []
     for i, (rect, rtype) in enumerate(zip(rects, types)):
         counts[rtype] = counts.get(rtype, 0) + 1
-        rooms.append(Room(i, rtype, f"{rtype}_{i}", tuple(float(v) for v in rect), *_styles(rtype, rng)))
+        rooms.append(
+            Room(i, rtype, f"{rtype}_{i}", tuple(float(v) for v in rect), *_styles(rtype, rng))
+        )
     walls = _walls(rects, doors, cfg)
     if len(walls) > cfg.max_boxes:
-        raise ConfigError(f"scene.max_boxes={cfg.max_boxes} is too small for this house: its walls alone need "
-                          f"{len(walls)} boxes")
+        raise ConfigError(
+            f"scene.max_boxes={cfg.max_boxes} is too small for this house: its walls alone need "
+            f"{len(walls)} boxes"
+        )
     placer = _Placer(cfg, rng, box_budget=cfg.max_boxes - len(walls), cyl_budget=cfg.max_cylinders)
     for room in rooms:
         placer.place_room(room, doors)
-    house = House(int(seed), cfg, tuple(float(v) for v in bounds), tuple(rooms), tuple(doors), tuple(walls), ())
+    house = House(
+        int(seed),
+        cfg,
+        tuple(float(v) for v in bounds),
+        tuple(rooms),
+        tuple(doors),
+        tuple(walls),
+        (),
+    )
     objects = list(placer.objects)
     while True:
         house = dataclasses.replace(house, objects=tuple(_renumber(objects)))
@@ -601,10 +687,14 @@ def generate_house(seed: int, cfg: SceneConfig | None = None, geo: GeodesicConfi
             # furniture cut a room off: drop that room's furniture, last placed first
             bad = {r.id for r, ok in zip(house.rooms, rooms_ok) if not ok}
             near = bad | {a for d in house.doors if set(d.rooms) & bad for a in d.rooms}
-            victims = [o for o in objects if o.room in bad] or [o for o in objects if o.room in near]
+            victims = [o for o in objects if o.room in bad] or [
+                o for o in objects if o.room in near
+            ]
             if not victims:
-                raise ConfigError(f"scene: seed {seed} gives a room unreachable without furniture; "
-                                  f"raise scene.door_width or lower geodesic.clearance")
+                raise ConfigError(
+                    f"scene: seed {seed} gives a room unreachable without furniture; "
+                    f"raise scene.door_width or lower geodesic.clearance"
+                )
             objects.remove(victims[-1])
             continue
         if all(objs_ok):
@@ -624,23 +714,76 @@ def house_arrays(house: House) -> SceneArrays:
     cfg = house.config
     boxes, cyls = [], []
     for w in house.walls:
-        boxes.append(dict(center=w.center, half=w.size, rgb=w.rgb, pattern=0, obj=-1,
-                          cat=catalog.CAT_WALL, region=-1))
+        boxes.append(
+            dict(
+                center=w.center,
+                half=w.size,
+                rgb=w.rgb,
+                pattern=0,
+                obj=-1,
+                cat=catalog.CAT_WALL,
+                region=-1,
+            )
+        )
     for o in house.objects:
         cat = CATEGORY_ID[o.category]
         for p in o.parts:
             if p.kind == "box":
-                boxes.append(dict(center=p.center, half=p.size, rgb=p.rgb, pattern=0, obj=o.id, cat=cat, region=o.room))
+                boxes.append(
+                    dict(
+                        center=p.center,
+                        half=p.size,
+                        rgb=p.rgb,
+                        pattern=0,
+                        obj=o.id,
+                        cat=cat,
+                        region=o.room,
+                    )
+                )
             else:
-                cyls.append(dict(center=p.center, radius=p.size[0], half_height=p.size[1], rgb=p.rgb,
-                                 obj=o.id, cat=cat, region=o.room))
-    rooms = [dict(rect=r.rect, type=ROOM_TYPES.index(r.type), floor_rgb=r.floor_rgb, floor_pattern=r.floor_pattern,
-                  wall_rgb=r.wall_rgb, wall_pattern=r.wall_pattern) for r in house.rooms]
-    objects = [dict(center=o.center, half=o.half, cat=CATEGORY_ID[o.category], room=o.room, portable=o.portable)
-               for o in house.objects]
+                cyls.append(
+                    dict(
+                        center=p.center,
+                        radius=p.size[0],
+                        half_height=p.size[1],
+                        rgb=p.rgb,
+                        obj=o.id,
+                        cat=cat,
+                        region=o.room,
+                    )
+                )
+    rooms = [
+        dict(
+            rect=r.rect,
+            type=ROOM_TYPES.index(r.type),
+            floor_rgb=r.floor_rgb,
+            floor_pattern=r.floor_pattern,
+            wall_rgb=r.wall_rgb,
+            wall_pattern=r.wall_pattern,
+        )
+        for r in house.rooms
+    ]
+    objects = [
+        dict(
+            center=o.center,
+            half=o.half,
+            cat=CATEGORY_ID[o.category],
+            room=o.room,
+            portable=o.portable,
+        )
+        for o in house.objects
+    ]
     try:
-        return from_primitives(boxes=boxes, cylinders=cyls, rooms=rooms, objects=objects, bounds=house.bounds,
-                               ceiling_height=cfg.wall_height, max_boxes=cfg.max_boxes,
-                               max_cylinders=cfg.max_cylinders, max_objects=cfg.max_objects)
+        return from_primitives(
+            boxes=boxes,
+            cylinders=cyls,
+            rooms=rooms,
+            objects=objects,
+            bounds=house.bounds,
+            ceiling_height=cfg.wall_height,
+            max_boxes=cfg.max_boxes,
+            max_cylinders=cfg.max_cylinders,
+            max_objects=cfg.max_objects,
+        )
     except ValueError as e:
         raise ConfigError(str(e)) from None
