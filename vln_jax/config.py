@@ -165,6 +165,9 @@ class PhysicsConfig:
     timestep: float = 0.004  # seconds per physics step
     substeps: int = 5  # physics steps per 50 Hz control step
     n_proxies: int = 4  # nearest house boxes mirrored into the MJX model for body contact
+    # contacts handed to the constraint solver each step: MJX's max_contact_points keeps the
+    # deepest ones after the narrow phase (floor and house together); 0 = keep all candidates
+    max_contacts: int = 24
     solver_iterations: int = 4
     ls_iterations: int = 6
 
@@ -172,6 +175,7 @@ class PhysicsConfig:
         _check_float(self, "timestep", 1e-4, 0.05)
         _check_int(self, "substeps", 1, 100)
         _check_int(self, "n_proxies", 0, 64)
+        _check_int(self, "max_contacts", 0, 4096)
         _check_int(self, "solver_iterations", 1, 100)
         _check_int(self, "ls_iterations", 1, 100)
 

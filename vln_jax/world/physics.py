@@ -63,10 +63,15 @@ def world_xml(cfg: PhysicsConfig, extra_worldbody: list[str] | None = None) -> s
         f'<option timestep="{cfg.timestep}" iterations="{cfg.solver_iterations}" '
         f'ls_iterations="{cfg.ls_iterations}"/>'
     )
+    sections = [opt]
+    if cfg.max_contacts > 0:
+        # after the narrow phase MJX keeps only the max_contact_points deepest contacts, so the
+        # solver's size stays fixed however many proxy pairs are candidates
+        sections.append(f'<custom><numeric name="max_contact_points" data="{cfg.max_contacts}"/></custom>')
     return robot.go2_world_xml(
         extra_worldbody=proxy_geoms_xml(cfg.n_proxies) + list(extra_worldbody or []),
         floor=True,
-        extra_sections=[opt],
+        extra_sections=sections,
     )
 
 

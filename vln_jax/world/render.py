@@ -57,7 +57,14 @@ from jax import lax
 
 from vln_jax.config import CameraConfig
 from vln_jax.world import scene_arrays as sa
-from vln_jax.world.camera import check_pose, pose_valid, quat_to_mat, ray_directions, rotate
+from vln_jax.world.camera import (
+    check_pose,
+    intrinsics,
+    pose_valid,
+    quat_to_mat,
+    ray_directions,
+    rotate,
+)
 from vln_jax.world.catalog import CAT_CEILING, CAT_FLOOR, CAT_VOID, CAT_WALL, CEILING_RGB
 
 # Primitive kinds of a hit.
@@ -79,6 +86,16 @@ OUTSIDE_FLOOR_RGB = (0.5, 0.5, 0.5)  # floor outside every room
 FLOPS_PER_BOX = 28
 FLOPS_PER_CYLINDER = 45
 FLOPS_PER_RAY_FIXED = 450
+FLOPS_CULL_PER_TILE_PRIM = 53  # 4 side planes x (3 mul + 2 add + 3 mul + 3 add + compare + and) + 1
+FLOPS_CULL_PER_PRIM = 20  # per camera: c - o (3), depth of centre and extent (10), near/far (7)
+FLOPS_COMPACT_PER_PRIM = 4  # per tile and primitive: score (select, 2 add) + count add; top_k not counted
+
+# Tiling (see "Tiles" in the module docstring).
+TILE_PX = 16  # target tile side, pixels (the divisor of each image side nearest to it)
+BOX_SLOTS = 32  # M_B: boxes tested per tile
+CYL_SLOTS = 8  # M_C: cylinders tested per tile
+CULL_MARGIN = 0.02  # metres added to every AABB half extent before the frustum test
+FALLBACK_FRACTION_INV = 32  # up to ceil(B / 32) overflowing cameras are re-rendered alone
 
 
 def flops_per_ray(n_boxes: int, n_cylinders: int) -> int:
@@ -269,6 +286,39 @@ def pattern_factor(pattern: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
 # ---------------------------------------------------------------------------------------------
 
 
+class _Ray(NamedTuple):
+    """Per-ray constants of the primitive tests."""
+
+    o: jax.Array  # [3] origin, metres world
+    d: jax.Array  # [3] direction (unit)
+    inv: jax.Array  # [3] safe 1 / d
+    inv_a: jax.Array  # [] 1 / (dx^2 + dy^2) (cylinder sides)
+    inv_dz: jax.Array  # [] safe 1 / dz
+
+
+def _ray(origin: jax.Array, direction: jax.Array) -> _Ray:
+    o = origin.astype(jnp.float32)  # [3]
+    d = direction.astype(jnp.float32)  # [3]
+    inv = _safe_inv(d)  # [3]
+    a = d[0] * d[0] + d[1] * d[1]  # []
+    inv_a = 1.0 / jnp.maximum(a, 1e-12)  # []
+    return _Ray(o=o, d=d, inv=inv, inv_a=inv_a, inv_dz=inv[2])
+
+
+def _nearest_box(ray: _Ray, lo, hi, mask) -> tuple[jax.Array, jax.Array]:
+    """(t, first index) of the nearest entering box hit over boxes lo, hi: 3 x [N], mask [N]."""
+    t_near, t_far, _ = _box_test(ray.o, ray.inv, lo, hi)  # [N] each
+    box_ok = mask & (t_near <= t_far) & (t_near > T_MIN)  # [N]
+    return _min_argmin(jnp.where(box_ok, t_near, jnp.inf))  # [], []
+
+
+def _nearest_cyl(ray: _Ray, cx, cy, r2, zlo, zhi, mask) -> tuple[jax.Array, jax.Array]:
+    """(t, first index) of the nearest entering cylinder hit over cylinders [N] (mask [N])."""
+    ts, side_ok, tc, cap_ok = _cyl_test(ray.o, ray.d, ray.inv_a, ray.inv_dz, cx, cy, r2, zlo, zhi)
+    t_cyl = jnp.minimum(jnp.where(side_ok, ts, jnp.inf), jnp.where(cap_ok, tc, jnp.inf))  # [N]
+    return _min_argmin(jnp.where(mask, t_cyl, jnp.inf))  # [], []
+
+
 def cast_ray(
     scene: sa.SceneArrays, origin: jax.Array, direction: jax.Array, max_depth: jax.Array
 ) -> Hit:
@@ -276,27 +326,33 @@ def cast_ray(
 
     scene: one house (unbatched leaves); origin: [3] metres world; direction: [3] unit vector
     (t is in metres only if it is unit); max_depth: [] metres along the ray.
+    Tests every primitive of the house (the brute-force path; :func:`render` culls per tile).
     """
-    o = origin.astype(jnp.float32)  # [3]
-    d = direction.astype(jnp.float32)  # [3]
+    ray = _ray(origin, direction)
     prep = _prepare(scene)
-    inv = _safe_inv(d)  # [3]
-    a = d[0] * d[0] + d[1] * d[1]  # []
-    inv_a = 1.0 / jnp.maximum(a, 1e-12)  # []
-    inv_dz = inv[2]  # []
+    tb, ib = _nearest_box(ray, prep.lo, prep.hi, scene.box_mask)  # [NB] tests -> one reduction
+    tcy, icy = _nearest_cyl(
+        ray, prep.cx, prep.cy, prep.r2, prep.zlo, prep.zhi, scene.cyl_mask
+    )  # [NC] tests -> one reduction
+    return _shade(scene, prep, ray, max_depth, tb, ib, tcy, icy)
 
-    # --- boxes: [NB] tests -> one (min, argmin) reduction
-    t_near, t_far, _ = _box_test(o, inv, prep.lo, prep.hi)  # [NB] each
-    box_ok = scene.box_mask & (t_near <= t_far) & (t_near > T_MIN)  # [NB]
-    tb, ib = _min_argmin(jnp.where(box_ok, t_near, jnp.inf))  # [], []
 
-    # --- cylinders: [NC] tests -> one (min, argmin) reduction
-    ts, side_ok, tc, cap_ok = _cyl_test(
-        o, d, inv_a, inv_dz, prep.cx, prep.cy, prep.r2, prep.zlo, prep.zhi
-    )
-    t_cyl = jnp.minimum(jnp.where(side_ok, ts, jnp.inf), jnp.where(cap_ok, tc, jnp.inf))  # [NC]
-    tcy, icy = _min_argmin(jnp.where(scene.cyl_mask, t_cyl, jnp.inf))  # [], []
+def _shade(
+    scene: sa.SceneArrays,
+    prep: _Prep,
+    ray: _Ray,
+    max_depth: jax.Array,
+    tb: jax.Array,
+    ib: jax.Array,
+    tcy: jax.Array,
+    icy: jax.Array,
+) -> Hit:
+    """The Hit of one ray given its nearest box (tb [], ib [] index into the house's boxes) and
+    nearest cylinder (tcy, icy): planes, the winner's normal, style, semantics and shading.
 
+    When tb (tcy) is inf the index is never read into the result (any in-range value works).
+    """
+    o, d, inv, inv_a, inv_dz = ray
     # --- planes
     ceil_h = scene.ceiling_height.astype(jnp.float32)  # []
     t_floor = jnp.where((d[2] < 0.0) & (o[2] > 0.0), -o[2] * inv_dz, jnp.inf)  # []
@@ -309,7 +365,6 @@ def cast_ray(
     t = jnp.where(hit, t_best, jnp.inf)  # []
     t_safe = jnp.where(hit, t_best, 0.0)  # [] finite for the shading maths
     p = o + t_safe * d  # [3] hit point
-
     # --- winning box: normal from the entering axis, attributes by one gather
     ibs = jnp.minimum(ib, scene.box_center.shape[0] - 1)
     ics = jnp.minimum(icy, scene.cyl_center.shape[0] - 1)
@@ -380,6 +435,174 @@ def cast_ray(
     rgb = jnp.clip(base * pattern_factor(pat, ca, cb) * light, 0.0, 1.0)  # [3]
     rgb = jnp.where(hit, rgb, 0.0)
     return Hit(t=t, normal=normal, kind=kind, index=index, rgb=rgb, obj=obj, cat=cat, region=region)
+# ---------------------------------------------------------------------------------------------
+# Tiles: frusta, culling, compaction
+# ---------------------------------------------------------------------------------------------
+
+
+class Tiling(NamedTuple):
+    """Static tiling of a camera (hashable: pass it as a static argument)."""
+
+    tile_h: int  # pixels per tile, vertically (divides cfg.height)
+    tile_w: int  # pixels per tile, horizontally (divides cfg.width)
+    box_slots: int  # M_B: boxes a tile's rays test (static bound on the kept boxes of a tile)
+    cyl_slots: int  # M_C: cylinders a tile's rays test
+
+
+def _divisor_near(n: int, target: int) -> int:
+    """The divisor of n nearest to target (the smaller one on a tie)."""
+    divs = [k for k in range(1, n + 1) if n % k == 0]
+    return min(divs, key=lambda k: (abs(k - target), k))
+
+
+def default_tiling(cfg: CameraConfig) -> Tiling:
+    """Tiles of about TILE_PX x TILE_PX pixels (a divisor of each image side), BOX_SLOTS /
+    CYL_SLOTS slots per tile (capped at the scene budget at trace time)."""
+    return Tiling(
+        tile_h=_divisor_near(cfg.height, TILE_PX),
+        tile_w=_divisor_near(cfg.width, TILE_PX),
+        box_slots=BOX_SLOTS,
+        cyl_slots=CYL_SLOTS,
+    )
+
+
+def _check_tiling(cfg: CameraConfig, tiling: Tiling) -> None:
+    if cfg.height % tiling.tile_h or cfg.width % tiling.tile_w:
+        raise ValueError(
+            f"tiling tile_h={tiling.tile_h}, tile_w={tiling.tile_w} must divide the image "
+            f"height={cfg.height} and width={cfg.width}"
+        )
+    if tiling.box_slots < 1 or tiling.cyl_slots < 1:
+        raise ValueError(
+            f"tiling box_slots={tiling.box_slots}, cyl_slots={tiling.cyl_slots} must be >= 1"
+        )
+
+
+def _to_tiles(x: np.ndarray | jax.Array, th: int, tw: int):
+    """[H, W, ...] -> [T, P, ...], T = (H / th) (W / tw) tiles (row-major) of P = th tw pixels."""
+    h, w = x.shape[:2]
+    rest = x.shape[2:]
+    x = x.reshape(h // th, th, w // tw, tw, *rest)
+    x = x.transpose(0, 2, 1, 3, *range(4, 4 + len(rest)))
+    return x.reshape((h // th) * (w // tw), th * tw, *rest)
+
+
+def _from_tiles(x: jax.Array, h: int, w: int, th: int, tw: int) -> jax.Array:
+    """Inverse of :func:`_to_tiles`: [T, P, ...] -> [H, W, ...]."""
+    rest = x.shape[2:]
+    x = x.reshape(h // th, w // tw, th, tw, *rest)
+    x = x.transpose(0, 2, 1, 3, *range(4, 4 + len(rest)))
+    return x.reshape(h, w, *rest)
+
+
+def _tile_planes(cfg: CameraConfig, tiling: Tiling) -> np.ndarray:
+    """Inward normals of the 4 side planes (through the camera centre) of every tile's frustum,
+    camera frame: [T, 4, 3] float32. A point x (camera frame, x[0] > 0) is inside iff n . x >= 0.
+
+    The planes pass through the tile's outer pixel *edges*, half a pixel outside the outermost
+    ray (pixel centre) of the tile: an angular margin far above float32 rounding.
+    """
+    k = intrinsics(cfg)
+    th, tw = tiling.tile_h, tiling.tile_w
+    out = []
+    for i0 in range(0, cfg.height, th):
+        for j0 in range(0, cfg.width, tw):
+            yl = -(j0 - k["cx"]) / k["fx"]  # y / x on the left edge (u = j0); rays have y/x <= yl
+            yr = -(j0 + tw - k["cx"]) / k["fx"]  # right edge; rays have y/x >= yr
+            zt = -(i0 - k["cy"]) / k["fy"]  # top edge (v = i0); rays have z/x <= zt
+            zb = -(i0 + th - k["cy"]) / k["fy"]  # bottom edge; rays have z/x >= zb
+            out.append([[yl, -1.0, 0.0], [-yr, 1.0, 0.0], [zt, 0.0, -1.0], [-zb, 0.0, 1.0]])
+    n = np.asarray(out, np.float64)  # [T, 4, 3]
+    return (n / np.linalg.norm(n, axis=-1, keepdims=True)).astype(np.float32)
+
+
+def _keep(planes_w, fwd, pos, max_depth, c, h, mask):
+    """Conservative frustum test of AABBs (p-vertex test): may the tile's rays hit them?
+
+    planes_w: [T, 4, 3] inward side normals, world; fwd: [3] optical axis, world; pos: [3]
+    camera centre; c, h: 3 x [N] AABB centre and half extents (margin included); mask: [N].
+    Returns [T, N] bool: False only when the box is entirely outside one side plane, behind the
+    camera, or beyond the far plane (z-buffer depth max_depth, where the rays stop).
+    """
+    rel = [c[k] - pos[k] for k in range(3)]  # 3 x [N]
+    dc = fwd[0] * rel[0] + fwd[1] * rel[1] + fwd[2] * rel[2]  # [N] depth of the centre
+    de = jnp.abs(fwd[0]) * h[0] + jnp.abs(fwd[1]) * h[1] + jnp.abs(fwd[2]) * h[2]  # [N]
+    ok = (mask & (dc + de >= 0.0) & (dc - de <= max_depth))[None, :]  # [1, N]
+    for q in range(4):  # the 4 side planes (unrolled)
+        n = [planes_w[:, q, k][:, None] for k in range(3)]  # 3 x [T, 1]
+        s = n[0] * rel[0] + n[1] * rel[1] + n[2] * rel[2]  # [T, N]
+        s = s + jnp.abs(n[0]) * h[0] + jnp.abs(n[1]) * h[1] + jnp.abs(n[2]) * h[2]  # p-vertex
+        ok = ok & (s >= 0.0)  # [T, N]
+    return ok
+
+
+def _compact(keep: jax.Array, m: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Stable compaction of keep [T, N] into m slots per row (one ``lax.top_k`` per row).
+
+    Returns (idx [T, m] int32: the kept primitives in increasing index order first, then unkept
+    ones (unused slots); ok [T, m] bool: slot holds a kept primitive; count [T] int32: kept
+    primitives, may exceed m = overflow). The scores are distinct integers (exact in float32):
+    kept i -> N - i, unkept i -> -1 - i, so the top m are the kept ones in index order.
+    """
+    n = keep.shape[-1]
+    i = lax.iota(jnp.int32, n)  # [N]
+    score = jnp.where(keep, n - i, -1 - i).astype(jnp.float32)  # [T, N]
+    _, idx = lax.top_k(score, m)  # [T, m]
+    count = jnp.sum(keep.astype(jnp.int32), axis=-1)  # [T]
+    ok = lax.iota(jnp.int32, m)[None, :] < count[:, None]  # [T, m]
+    return idx.astype(jnp.int32), ok, count.astype(jnp.int32)
+
+
+class _Camera(NamedTuple):
+    valid: jax.Array  # [] bool pose finite
+    pos: jax.Array  # [3] float32 (0 when not valid)
+    rot: jax.Array  # [3, 3] camera -> world (identity when not valid)
+
+
+def _camera(cam_pos: jax.Array, cam_quat: jax.Array) -> _Camera:
+    valid = pose_valid(cam_pos, cam_quat)  # []
+    pos = jnp.where(valid, cam_pos, 0.0).astype(jnp.float32)  # [3] keep the maths finite
+    quat = jnp.where(valid, cam_quat, jnp.array([1.0, 0.0, 0.0, 0.0])).astype(jnp.float32)  # [4]
+    return _Camera(valid=valid, pos=pos, rot=quat_to_mat(quat))
+
+
+class _Culled(NamedTuple):
+    """Per-tile candidate lists of one camera."""
+
+    box_idx: jax.Array  # [T, MB] int32 box indices (increasing), 0 in unused slots
+    box_ok: jax.Array  # [T, MB] bool slot used
+    box_count: jax.Array  # [T] int32 boxes kept (> MB: overflow)
+    cyl_idx: jax.Array  # [T, MC] int32
+    cyl_ok: jax.Array  # [T, MC] bool
+    cyl_count: jax.Array  # [T] int32
+
+
+def _cull(scene: sa.SceneArrays, cam: _Camera, cfg: CameraConfig, tiling: Tiling) -> _Culled:
+    nb, nc = scene.box_center.shape[0], scene.cyl_center.shape[0]
+    planes_w = rotate(cam.rot, jnp.asarray(_tile_planes(cfg, tiling)))  # [T, 4, 3] world
+    fwd = cam.rot[:, 0]  # [3] optical axis, world
+    md = jnp.float32(cfg.max_depth)
+    bc = scene.box_center.astype(jnp.float32)  # [NB, 3]
+    bh = scene.box_half.astype(jnp.float32) + CULL_MARGIN  # [NB, 3]
+    keep_b = _keep(
+        planes_w, fwd, cam.pos, md, [bc[:, k] for k in range(3)], [bh[:, k] for k in range(3)],
+        scene.box_mask,
+    )  # [T, NB]
+    cc = scene.cyl_center.astype(jnp.float32)  # [NC, 3]
+    r = scene.cyl_radius.astype(jnp.float32) + CULL_MARGIN  # [NC]
+    hz = scene.cyl_half_height.astype(jnp.float32) + CULL_MARGIN  # [NC]
+    keep_c = _keep(
+        planes_w, fwd, cam.pos, md, [cc[:, 0], cc[:, 1], cc[:, 2]], [r, r, hz], scene.cyl_mask
+    )  # [T, NC]
+    bi, bo, bn = _compact(keep_b, min(tiling.box_slots, nb))
+    ci, co, cn = _compact(keep_c, min(tiling.cyl_slots, nc))
+    return _Culled(box_idx=bi, box_ok=bo, box_count=bn, cyl_idx=ci, cyl_ok=co, cyl_count=cn)
+
+
+def _overflow(cul: _Culled) -> jax.Array:
+    """[] bool: some tile kept more primitives than it has slots (its tiled render is not exact)."""
+    mb, mc = cul.box_idx.shape[-1], cul.cyl_idx.shape[-1]
+    return jnp.any(cul.box_count > mb) | jnp.any(cul.cyl_count > mc)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -387,50 +610,218 @@ def cast_ray(
 # ---------------------------------------------------------------------------------------------
 
 
-def render(
-    scene: sa.SceneArrays, cam_pos: jax.Array, cam_quat: jax.Array, cfg: CameraConfig
-) -> Frame:
-    """Render one camera in one house.
-
-    scene: one house; cam_pos: [3] metres world; cam_quat: [4] (w, x, y, z) camera -> world
-    (camera frame x forward, y left, z up; see camera.py); cfg: static CameraConfig.
-    A non-finite pose gives ``valid = False``, depth all NaN and semantic all -1 (never a silently
-    black image); host code should call :func:`render_checked`, which raises instead.
-    """
-    dirs_cam = jnp.asarray(ray_directions(cfg).reshape(-1, 3))  # [R, 3] R = H * W
-    cos_axis = dirs_cam[:, 0]  # [R] cosine to the optical axis
-    valid = pose_valid(cam_pos, cam_quat)  # []
-    pos = jnp.where(valid, cam_pos, 0.0).astype(jnp.float32)  # [3] keep the maths finite
-    quat = jnp.where(valid, cam_quat, jnp.array([1.0, 0.0, 0.0, 0.0])).astype(jnp.float32)  # [4]
-    dirs = rotate(quat_to_mat(quat), dirs_cam)  # [R, 3] world frame
-    max_t = cfg.max_depth / cos_axis  # [R] ray length at which depth reaches max_depth
-    hits = jax.vmap(cast_ray, in_axes=(None, None, 0, 0))(scene, pos, dirs, max_t)
+def _frame(hits: Hit, cos_axis: jax.Array, valid: jax.Array, cfg: CameraConfig) -> Frame:
+    """Frame of one camera from its hits ([H, W] leading axes) and cos_axis [H, W]."""
     depth = jnp.where(
         hits.kind != KIND_NONE, jnp.minimum(hits.t * cos_axis, cfg.max_depth), cfg.max_depth
     )
-    depth = jnp.where(valid, depth, jnp.nan).astype(jnp.float32)  # [R]
-    rgb = jnp.round(hits.rgb * 255.0).astype(jnp.uint8)  # [R, 3]
-    sem = jnp.stack([hits.obj, hits.cat, hits.region], axis=-1)  # [R, 3]
+    depth = jnp.where(valid, depth, jnp.nan).astype(jnp.float32)  # [H, W]
+    rgb = jnp.round(hits.rgb * 255.0).astype(jnp.uint8)  # [H, W, 3]
+    sem = jnp.stack([hits.obj, hits.cat, hits.region], axis=-1)  # [H, W, 3]
     sem = jnp.where(valid, sem, -1).astype(jnp.int32)
+    return Frame(rgb=rgb, depth=depth, semantic=sem, valid=valid)
+
+
+def render_bruteforce(
+    scene: sa.SceneArrays, cam_pos: jax.Array, cam_quat: jax.Array, cfg: CameraConfig
+) -> Frame:
+    """Render one camera testing every ray against every primitive (the reference path and the
+    fallback of :func:`render`). Same arguments and result as :func:`render`."""
     h, w = cfg.height, cfg.width
-    return Frame(
-        rgb=rgb.reshape(h, w, 3),
-        depth=depth.reshape(h, w),
-        semantic=sem.reshape(h, w, 3),
-        valid=valid,
-    )
+    dirs_cam = jnp.asarray(ray_directions(cfg).reshape(-1, 3))  # [R, 3] R = H * W
+    cos_axis = dirs_cam[:, 0]  # [R] cosine to the optical axis
+    cam = _camera(cam_pos, cam_quat)
+    dirs = rotate(cam.rot, dirs_cam)  # [R, 3] world frame
+    max_t = cfg.max_depth / cos_axis  # [R] ray length at which depth reaches max_depth
+    hits = jax.vmap(cast_ray, in_axes=(None, None, 0, 0))(scene, cam.pos, dirs, max_t)
+    hits = jax.tree.map(lambda x: x.reshape(h, w, *x.shape[1:]), hits)
+    return _frame(hits, cos_axis.reshape(h, w), cam.valid, cfg)
+
+
+def render_bruteforce_batch(
+    scenes: sa.SceneArrays, cam_pos: jax.Array, cam_quat: jax.Array, cfg: CameraConfig
+) -> Frame:
+    """:func:`render_bruteforce` vmapped over B cameras, each in its own house."""
+    return jax.vmap(functools.partial(render_bruteforce, cfg=cfg))(scenes, cam_pos, cam_quat)
+
+
+def _render_tiled_one(
+    scene: sa.SceneArrays, cam_pos: jax.Array, cam_quat: jax.Array, cfg: CameraConfig, tiling: Tiling
+) -> tuple[Frame, jax.Array]:
+    """Tiled render of one camera -> (Frame, overflow [] bool). Exact when not overflow."""
+    h, w, th, tw = cfg.height, cfg.width, tiling.tile_h, tiling.tile_w
+    dirs_cam = _to_tiles(ray_directions(cfg), th, tw)  # [T, P, 3] numpy
+    cos_axis = jnp.asarray(dirs_cam[..., 0])  # [T, P]
+    cam = _camera(cam_pos, cam_quat)
+    dirs = rotate(cam.rot, jnp.asarray(dirs_cam))  # [T, P, 3] world frame
+    max_t = cfg.max_depth / cos_axis  # [T, P]
+    prep = _prepare(scene)
+    cul = _cull(scene, cam, cfg, tiling)
+    bi, ci = cul.box_idx, cul.cyl_idx  # [T, MB], [T, MC]
+    cand_b = (tuple(x[bi] for x in prep.lo), tuple(x[bi] for x in prep.hi), cul.box_ok)
+    cand_c = (prep.cx[ci], prep.cy[ci], prep.r2[ci], prep.zlo[ci], prep.zhi[ci], cul.cyl_ok)
+
+    def tile(cb, cc, bids, cids, d_t, mt_t):  # one tile: [MB] / [MC] candidates, [P] rays
+        def one(d, mt):  # one ray
+            ray = _ray(cam.pos, d)
+            tb, sb = _nearest_box(ray, *cb)  # [MB] tests -> one reduction
+            tcy, sc = _nearest_cyl(ray, *cc)  # [MC] tests -> one reduction
+            return _shade(scene, prep, ray, mt, tb, bids[sb], tcy, cids[sc])
+
+        return jax.vmap(one)(d_t, mt_t)
+
+    hits = jax.vmap(tile)(cand_b, cand_c, bi, ci, dirs, max_t)  # leaves [T, P, ...]
+    hits = jax.tree.map(lambda x: _from_tiles(x, h, w, th, tw), hits)  # [H, W, ...]
+    cos_hw = _from_tiles(cos_axis, h, w, th, tw)  # [H, W]
+    return _frame(hits, cos_hw, cam.valid, cfg), _overflow(cul)
+
+
+def _render_many(
+    scenes: sa.SceneArrays, cam_pos: jax.Array, cam_quat: jax.Array, cfg: CameraConfig, tiling: Tiling
+) -> Frame:
+    """B cameras (leading axis B on every leaf): tiled render, exact fallback for overflow.
+
+    Fallback (decided for the whole batch, outside any vmap, so it is a real branch): no camera
+    overflows -> tiled frames as they are; 1..K overflow (K = ceil(B / FALLBACK_FRACTION_INV))
+    -> those cameras (gathered into a batch of K) are re-rendered by brute force and scattered
+    back; more than K -> every camera is rendered by brute force.
+    """
+    b = cam_pos.shape[0]
+    frames, over = jax.vmap(functools.partial(_render_tiled_one, cfg=cfg, tiling=tiling))(
+        scenes, cam_pos, cam_quat
+    )  # leaves [B, ...], over [B]
+    brute = jax.vmap(functools.partial(render_bruteforce, cfg=cfg))
+    k = min(b, -(-b // FALLBACK_FRACTION_INV))
+    n_over = jnp.sum(over.astype(jnp.int32))
+
+    def keep(fr):
+        return fr
+
+    def fix_some(fr):  # re-render the (at most k) overflowing cameras; fill slots redo camera 0
+        ids = jnp.nonzero(over, size=k, fill_value=0)[0]  # [k]
+        sub = jax.tree.map(lambda x: x[ids], (scenes, cam_pos, cam_quat))
+        fb = brute(*sub)
+        return jax.tree.map(lambda a, v: a.at[ids].set(v), fr, fb)
+
+    def fix_all(fr):
+        return brute(scenes, cam_pos, cam_quat)
+
+    branch = jnp.where(n_over == 0, 0, jnp.where(n_over <= k, 1, 2))
+    return lax.switch(branch, (keep, fix_some, fix_all), frames)
+
+
+@functools.lru_cache(maxsize=None)
+def _many_fn(cfg: CameraConfig, tiling: Tiling):
+    """:func:`_render_many` with a vmap rule: ``vmap`` (also nested, or ``lax.map`` with
+    batch_size) of it flattens the new batch axis into B, so the fallback branch stays a branch
+    (a plain vmap would turn ``lax.switch`` into a select that always runs the brute force)."""
+
+    @jax.custom_batching.custom_vmap
+    def many(scenes, cam_pos, cam_quat):
+        return _render_many(scenes, cam_pos, cam_quat, cfg, tiling)
+
+    @many.def_vmap
+    def _rule(axis_size, in_batched, scenes, cam_pos, cam_quat):
+        args = (scenes, cam_pos, cam_quat)
+        args = jax.tree.map(
+            lambda x, bt: x if bt else jnp.broadcast_to(x, (axis_size, *x.shape)), args, tuple(in_batched)
+        )
+        flat = jax.tree.map(lambda x: x.reshape(x.shape[0] * x.shape[1], *x.shape[2:]), args)
+        out = many(*flat)
+        out = jax.tree.map(lambda x: x.reshape(axis_size, -1, *x.shape[1:]), out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return many
+
+
+def render(
+    scene: sa.SceneArrays,
+    cam_pos: jax.Array,
+    cam_quat: jax.Array,
+    cfg: CameraConfig,
+    tiling: Tiling | None = None,
+) -> Frame:
+    """Render one camera in one house (tiled, culled; exactly equal to :func:`render_bruteforce`).
+
+    scene: one house; cam_pos: [3] metres world; cam_quat: [4] (w, x, y, z) camera -> world
+    (camera frame x forward, y left, z up; see camera.py); cfg: static CameraConfig; tiling:
+    static :class:`Tiling` (None: :func:`default_tiling`).
+    A non-finite pose gives ``valid = False``, depth all NaN and semantic all -1 (never a silently
+    black image); host code should call :func:`render_checked`, which raises instead.
+    ``jax.vmap`` of this function is fine: its vmap rule renders the batch with
+    :func:`render_batch` (the fallback decision is taken once per batch).
+    """
+    tiling = tiling or default_tiling(cfg)
+    _check_tiling(cfg, tiling)
+    one = jax.tree.map(lambda x: jnp.asarray(x)[None], (scene, cam_pos, cam_quat))
+    out = _many_fn(cfg, tiling)(*one)
+    return jax.tree.map(lambda x: x[0], out)
 
 
 def render_batch(
-    scenes: sa.SceneArrays, cam_pos: jax.Array, cam_quat: jax.Array, cfg: CameraConfig
+    scenes: sa.SceneArrays,
+    cam_pos: jax.Array,
+    cam_quat: jax.Array,
+    cfg: CameraConfig,
+    tiling: Tiling | None = None,
 ) -> Frame:
     """Render B cameras, each in its own house. scenes: leaves [B, ...]; cam_pos [B, 3];
-    cam_quat [B, 4] -> Frame with a leading B axis."""
-    return jax.vmap(functools.partial(render, cfg=cfg))(scenes, cam_pos, cam_quat)
+    cam_quat [B, 4] -> Frame with a leading B axis. Tiled with the exact fallback of
+    :func:`_render_many`; equal to :func:`render_bruteforce_batch`."""
+    tiling = tiling or default_tiling(cfg)
+    _check_tiling(cfg, tiling)
+    return _many_fn(cfg, tiling)(scenes, jnp.asarray(cam_pos), jnp.asarray(cam_quat))
 
 
-render_jit = jax.jit(render, static_argnames=("cfg",))
-render_batch_jit = jax.jit(render_batch, static_argnames=("cfg",))
+render_jit = jax.jit(render, static_argnames=("cfg", "tiling"))
+render_batch_jit = jax.jit(render_batch, static_argnames=("cfg", "tiling"))
+render_bruteforce_jit = jax.jit(render_bruteforce, static_argnames=("cfg",))
+render_bruteforce_batch_jit = jax.jit(render_bruteforce_batch, static_argnames=("cfg",))
+
+
+class CullStats(NamedTuple):
+    """Culling statistics of B cameras."""
+
+    boxes: jax.Array  # [B, T] int32 boxes kept per tile
+    cylinders: jax.Array  # [B, T] int32 cylinders kept per tile
+    overflow: jax.Array  # [B] bool: some tile of the camera has more than its slots
+
+
+def culling_stats(
+    scenes: sa.SceneArrays,
+    cam_pos: jax.Array,
+    cam_quat: jax.Array,
+    cfg: CameraConfig,
+    tiling: Tiling | None = None,
+) -> CullStats:
+    """Kept primitives per tile of B cameras (scenes leaves [B, ...], cam_pos [B, 3], cam_quat
+    [B, 4]); jittable (cfg, tiling static). See :func:`culling_summary` for host-side numbers."""
+    tiling = tiling or default_tiling(cfg)
+    _check_tiling(cfg, tiling)
+
+    def one(scene, p, q):
+        cul = _cull(scene, _camera(p, q), cfg, tiling)
+        return CullStats(boxes=cul.box_count, cylinders=cul.cyl_count, overflow=_overflow(cul))
+
+    return jax.vmap(one)(scenes, cam_pos, cam_quat)
+
+
+culling_stats_jit = jax.jit(culling_stats, static_argnames=("cfg", "tiling"))
+
+
+def culling_summary(stats: CullStats) -> dict:
+    """Host-side summary: mean / p99 / max kept boxes and cylinders per tile, overflow fraction."""
+    b, c = np.asarray(stats.boxes), np.asarray(stats.cylinders)
+    return {
+        "tiles_per_frame": int(b.shape[-1]),
+        "boxes_per_tile_mean": float(b.mean()),
+        "boxes_per_tile_p99": float(np.percentile(b, 99)),
+        "boxes_per_tile_max": int(b.max()),
+        "cylinders_per_tile_mean": float(c.mean()),
+        "cylinders_per_tile_p99": float(np.percentile(c, 99)),
+        "cylinders_per_tile_max": int(c.max()),
+        "overflow_frac": float(np.mean(np.asarray(stats.overflow))),
+    }
 
 
 def render_checked(scene: sa.SceneArrays, cam_pos, cam_quat, cfg: CameraConfig) -> Frame:
