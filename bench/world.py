@@ -59,15 +59,19 @@ def camera_poses(pose: np.ndarray, mount: str):
     return cp, cq
 
 
-def chunked_render(scenes, cam_pos, cam_quat, cam: CameraConfig, chunk: int):
-    """render_batch over B envs in chunks of ``chunk`` (bounds live memory at large B)."""
-    from vln_jax.world import render
-
-    one = lambda args: render.render(args[0], args[1], args[2], cam)
-    return jax.lax.map(one, (scenes, cam_pos, cam_quat), batch_size=chunk)
+def chunked(fn, scenes, cam_pos, cam_quat, chunk: int):
+    """``fn`` (a batched renderer) over B envs in chunks of ``chunk`` (bounds live memory)."""
+    b = cam_pos.shape[0]
+    n = b // chunk
+    split = lambda x: x.reshape(n, chunk, *x.shape[1:])
+    out = jax.lax.map(
+        lambda a: fn(*a), (jax.tree.map(split, scenes), split(cam_pos), split(cam_quat))
+    )
+    return jax.tree.map(lambda x: x.reshape(b, *x.shape[2:]), out)
 
 
 def render_part(houses, poses, resolutions, batches, reps: int) -> list[dict]:
+    """Tiled (culling) renderer vs the brute-force renderer, same houses, poses and run."""
     from vln_jax.world import render
 
     rows = []
@@ -81,29 +85,62 @@ def render_part(houses, poses, resolutions, batches, reps: int) -> list[dict]:
             scenes, pose = env_batch(houses, poses, batch)
             cp, cq = camera_poses(pose, "head")
             chunk = max(1, min(batch, (1 << 22) // (res * res)))
-            fn = jax.jit(lambda s, p, q: chunked_render(s, p, q, cam, chunk))
-            t = time_fn(lambda: fn(scenes, cp, cq), reps=reps)
-            fps = batch / t["median_s"]
-            rays = fps * res * res
-            tests = rays * (nb + nc + 2)
-            flops = rays * render.flops_per_ray(nb, nc)
-            rows.append(
-                {
-                    "res": res,
-                    "batch": batch,
-                    "frames_per_s": fps,
-                    "rays_per_s": rays,
-                    "ray_prim_tests_per_s": tests,
-                    "achieved_tflops": flops / 1e12,
-                    "frac_fp32_peak": (flops / peak) if peak else None,
-                    "compile_s": t["first_call_s"] - t["median_s"],
-                    "median_s": t["median_s"],
-                    "chunk": chunk,
-                    "boxes": nb,
-                    "cylinders": nc,
-                }
+            while batch % chunk:
+                chunk //= 2
+            stats = render.culling_summary(render.culling_stats_jit(scenes, cp, cq, cfg=cam))
+            impls = {
+                "tiled": lambda s, p, q: render.render_batch(s, p, q, cam),
+                "bruteforce": lambda s, p, q: render.render_bruteforce_batch(s, p, q, cam),
+            }
+            outs = {}
+            for impl, f in impls.items():
+                fn = jax.jit(lambda s, p, q, f=f: chunked(f, s, p, q, chunk))
+                t = time_fn(lambda: fn(scenes, cp, cq), reps=reps)
+                outs[impl] = fn(scenes, cp, cq)
+                fps = batch / t["median_s"]
+                rays = fps * res * res
+                if impl == "tiled":
+                    executed = render.flops_per_frame_tiled(cam, nb, nc) * fps
+                    useful = (
+                        render.flops_per_frame_tiled(
+                            cam,
+                            nb,
+                            nc,
+                            kept_boxes=stats["boxes_per_tile_mean"],
+                            kept_cylinders=stats["cylinders_per_tile_mean"],
+                        )
+                        * fps
+                    )
+                else:
+                    executed = useful = render.flops_per_frame(cam, nb, nc) * fps
+                rows.append(
+                    {
+                        "impl": impl,
+                        "res": res,
+                        "batch": batch,
+                        "frames_per_s": fps,
+                        "rays_per_s": rays,
+                        "ray_prim_tests_per_s": rays * (nb + nc + 2)
+                        if impl == "bruteforce"
+                        else rays
+                        * (stats["boxes_per_tile_mean"] + stats["cylinders_per_tile_mean"] + 2),
+                        "executed_tflops": executed / 1e12,
+                        "useful_tflops": useful / 1e12,
+                        "frac_fp32_peak": (executed / peak) if peak else None,
+                        "compile_s": t["first_call_s"] - t["median_s"],
+                        "median_s": t["median_s"],
+                        "chunk": chunk,
+                        "boxes": nb,
+                        "cylinders": nc,
+                        "culling": stats,
+                    }
+                )
+                print(rows[-1], flush=True)
+            same = all(
+                bool(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True))
+                for a, b in zip(outs["tiled"], outs["bruteforce"])
             )
-            print(rows[-1], flush=True)
+            rows[-1]["tiled_equals_bruteforce"] = rows[-2]["tiled_equals_bruteforce"] = same
     return rows
 
 
@@ -120,7 +157,9 @@ def mjx_ray_part(houses, poses, res: int, batch: int, reps: int) -> list[dict]:
 
     # the Go2 is in the model (MJX needs degrees of freedom); group 0 excludes it from the rays
     # (mjx.ray indexes mat_rgba, so the model needs at least one material)
-    xml = house_mjcf(houses[0]).replace("<worldbody>", '<asset><material name="mjx_ray_pad"/></asset><worldbody>', 1)
+    xml = house_mjcf(houses[0]).replace(
+        "<worldbody>", '<asset><material name="mjx_ray_pad"/></asset><worldbody>', 1
+    )
     m = mujoco.MjModel.from_xml_string(xml)
     mx = mjx.put_model(m)
     dx = mjx.forward(mx, mjx.make_data(mx))
@@ -157,15 +196,16 @@ def mjx_ray_part(houses, poses, res: int, batch: int, reps: int) -> list[dict]:
     ]
 
 
-def physics_part(houses, poses, batches, proxies, n_ctrl: int, reps: int) -> list[dict]:
+def physics_part(houses, poses, batches, variants, n_ctrl: int, reps: int) -> list[dict]:
+    """variants: (n_proxies, max_contacts) pairs; (0, *) is the empty floor."""
     from vln_jax.world import physics
 
     rows = []
-    for k in proxies:
-        pcfg = PhysicsConfig(n_proxies=k)
+    for k, mc in variants:
+        pcfg = PhysicsConfig(n_proxies=k, max_contacts=mc)
         world = physics.make_world(pcfg)
         for batch in batches:
-            if k > 8 and batch > 4096:
+            if (k > 8 or mc == 0) and batch > 4096:
                 continue
             scenes, pose = env_batch(houses, poses, batch)
             boxes = jax.vmap(physics.collision_boxes)(scenes)
@@ -191,10 +231,13 @@ def physics_part(houses, poses, batches, proxies, n_ctrl: int, reps: int) -> lis
             steps = batch * n_ctrl * pcfg.substeps / t["median_s"]
             end = fn(data, boxes, ctrl)
             z = np.asarray(end.qpos[:, 2])
+            name = "empty floor" if k == 0 else f"furnished, {k} proxies"
+            name += f", {mc} deepest contacts" if mc else ", all contacts"
             rows.append(
                 {
-                    "variant": "empty floor" if k == 0 else f"furnished, {k} proxies",
+                    "variant": name,
                     "proxies": k,
+                    "max_contacts": mc,
                     "batch": batch,
                     "physics_steps_per_s": steps,
                     "control_steps_per_s": steps / pcfg.substeps,
@@ -219,7 +262,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--resolutions", default="64,128,224")
     p.add_argument("--render-batches", default="1024,4096")
     p.add_argument("--physics-batches", default="1024,4096,8192,16384")
-    p.add_argument("--proxies", default="0,4,8,32")
+    p.add_argument(
+        "--variants",
+        default="0:24,4:24,8:24,4:0",
+        help="n_proxies:max_contacts pairs (0 proxies = empty floor; 0 contacts = keep all)",
+    )
     p.add_argument("--n-ctrl", type=int, default=20, help="control steps per timed rollout")
     args = p.parse_args(argv)
     ints = lambda s: [int(v) for v in s.split(",") if v]
@@ -236,13 +283,15 @@ def main(argv: list[str] | None = None) -> None:
         print_table(
             rows,
             [
+                "impl",
                 "res",
                 "batch",
                 "frames_per_s",
                 "ray_prim_tests_per_s",
-                "achieved_tflops",
+                "useful_tflops",
                 "frac_fp32_peak",
                 "compile_s",
+                "tiled_equals_bruteforce",
             ],
             "render",
         )
@@ -254,8 +303,9 @@ def main(argv: list[str] | None = None) -> None:
         payload["mjx_ray_baseline"] = base
         write_result("world_render", payload, args.out)
     if args.part in ("physics", "all"):
+        variants = [tuple(int(x) for x in v.split(":")) for v in args.variants.split(",") if v]
         rows = physics_part(
-            houses, poses, ints(args.physics_batches), ints(args.proxies), args.n_ctrl, args.reps
+            houses, poses, ints(args.physics_batches), variants, args.n_ctrl, args.reps
         )
         print_table(
             rows,
@@ -265,7 +315,7 @@ def main(argv: list[str] | None = None) -> None:
         payload["physics"] = rows
         empty = {r["batch"]: r["physics_steps_per_s"] for r in rows if r["proxies"] == 0}
         payload["furnished_over_empty"] = {
-            f"{r['proxies']}@{r['batch']}": r["physics_steps_per_s"] / empty[r["batch"]]
+            f"{r['variant']} @ {r['batch']}": r["physics_steps_per_s"] / empty[r["batch"]]
             for r in rows
             if r["proxies"] > 0 and r["batch"] in empty
         }

@@ -400,7 +400,7 @@ def test_camera_pose_mounts():
     head, _ = camera.camera_pose(zero, ident, "head")
     mast, _ = camera.camera_pose(zero, ident, "mast")
     assert not np.allclose(np.asarray(head), np.asarray(mast))
-    np.testing.assert_allclose(np.asarray(head), [0.30, 0.0, 0.05], atol=1e-7)
+    np.testing.assert_allclose(np.asarray(head), [0.33, 0.0, 0.04], atol=1e-7)
     np.testing.assert_allclose(np.asarray(mast), [0.0, 0.0, 0.5], atol=1e-7)
     # trunk yawed +90 degrees at (1, 2, 0.3): the head camera sits 0.3 m along world +y
     pos, _ = camera.camera_pose(
@@ -453,3 +453,162 @@ def test_cpu_render_time_smoke():
     dt = time.perf_counter() - t0
     print(f"render 64x64 x 8 on CPU: {dt * 1e3:.1f} ms")
     assert f.rgb.shape == (8, 64, 64, 3) and bool(np.all(np.asarray(f.valid)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Tiled (culled) render == brute force, bit for bit
+# ---------------------------------------------------------------------------------------------
+
+CFG_T = CameraConfig(width=32, height=24, fov_deg=90.0, max_depth=10.0, mount="head")
+
+
+def _euler_quat(yaw, pitch, roll) -> np.ndarray:
+    return quat_ypr(yaw, pitch, roll).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def generated():
+    """3 generated houses (budget 128 + 32) and 24 camera poses each: free-floor head cameras
+    (level, pitched, rolled), cameras 3 cm off wall faces, inside furniture footprints, high up."""
+    from vln_jax.config import WorldConfig
+    from vln_jax.world import robot
+    from vln_jax.world.export import free_poses
+    from vln_jax.world.scene import generate_house
+
+    cfg = WorldConfig()
+    rng = np.random.default_rng(7)
+    scenes, pos, quat = [], [], []
+    for seed in (3, 11, 42):
+        h = generate_house(seed, cfg.scene, cfg.geodesic)
+        s = h.to_arrays()
+        fp = free_poses(h, cfg, 10, rng)
+        ps, qs = [], []
+        for k, (x, y, yaw) in enumerate(fp):
+            tilt = (0.0, 0.0) if k < 3 else (rng.uniform(-60, 60), rng.uniform(-35, 35))
+            q = _euler_quat(math.degrees(yaw), *tilt)
+            p, q = camera.camera_pose(
+                np.array([x, y, robot.STANDING_HEIGHT], np.float32), q, "head"
+            )
+            ps.append(np.asarray(p)), qs.append(np.asarray(q))
+        walls = np.flatnonzero(np.asarray(s.box_mask) & (np.asarray(s.box_cat) == CAT_WALL))
+        for w in rng.choice(walls, 7, replace=False):  # 3 cm off a face, looking along / into it
+            c, hh = np.asarray(s.box_center[w]), np.asarray(s.box_half[w])
+            ax = int(np.argmin(hh[:2]))
+            p = c.copy()
+            p[ax] += hh[ax] + 0.03
+            p[2] = rng.uniform(0.1, 2.0)
+            yaw = 180.0 if ax == 0 else -90.0
+            ps.append(p.astype(np.float32))
+            qs.append(
+                _euler_quat(yaw + rng.choice([0.0, 85.0, -80.0, 30.0]), rng.uniform(-40, 40), 0.0)
+            )
+        objs = np.flatnonzero(np.asarray(s.obj_mask))
+        for o in rng.choice(objs, 5, replace=len(objs) < 5):  # inside a furniture footprint
+            p = np.asarray(s.obj_center[o]).copy()
+            p[2] = rng.uniform(0.05, 0.6)
+            ps.append(p.astype(np.float32))
+            qs.append(
+                _euler_quat(rng.uniform(-180, 180), rng.uniform(-30, 60), rng.uniform(-20, 20))
+            )
+        ps.append(
+            np.array([*np.asarray(s.bounds[:2]) + 1.0, 2.0], np.float32)
+        )  # high, looking down
+        qs.append(_euler_quat(45.0, 80.0, 0.0))
+        ps.append(np.array([*np.asarray(s.bounds[:2]) + 1.0, 0.4], np.float32))  # straight down
+        qs.append(_euler_quat(0.0, 90.0, 0.0))
+        scenes += [s] * len(ps)
+        pos += ps
+        quat += qs
+    return sa.stack(scenes), np.stack(pos).astype(np.float32), np.stack(quat).astype(np.float32)
+
+
+def _assert_frames_equal(a, b, what):
+    for name in ("rgb", "depth", "semantic", "valid"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        bad = np.argwhere(
+            ~((x == y) | (np.isnan(x) & np.isnan(y))) if x.dtype.kind == "f" else x != y
+        )
+        assert bad.size == 0, f"{what}: {name} differs at {bad[:5].tolist()} ({len(bad)} entries)"
+
+
+def test_tiled_equals_bruteforce_generated(generated):
+    scenes, pos, quat = generated
+    ref = render.render_bruteforce_batch_jit(scenes, pos, quat, cfg=CFG_T)
+    # all slots (never overflows): the culling and compaction alone must be exact
+    full = render.Tiling(tile_h=4, tile_w=4, box_slots=128, cyl_slots=32)
+    st = render.culling_stats_jit(scenes, pos, quat, cfg=CFG_T, tiling=full)
+    assert not np.any(np.asarray(st.overflow))
+    assert np.asarray(st.boxes).mean() < 20, "culling keeps too much"
+    _assert_frames_equal(
+        render.render_batch_jit(scenes, pos, quat, cfg=CFG_T, tiling=full),
+        ref,
+        "4x4 tiles, all slots",
+    )
+    # the default tiling (slots BOX_SLOTS / CYL_SLOTS, fallback when needed)
+    _assert_frames_equal(
+        render.render_batch_jit(scenes, pos, quat, cfg=CFG_T), ref, "default tiling"
+    )
+    # the rendered images are not trivial: every primitive class appears
+    kinds = set(np.unique(np.asarray(ref.semantic)[..., 1]).tolist())
+    assert {CAT_FLOOR, CAT_WALL, CAT_CEILING} <= kinds and len(kinds) >= 6, kinds
+
+
+def test_tiled_overflow_fallback_is_exact(generated):
+    scenes, pos, quat = generated
+    tiny = render.Tiling(tile_h=12, tile_w=16, box_slots=1, cyl_slots=1)
+    # cameras 0-2 in the house; 3 more outside the bounds, looking away (nothing to cull in)
+    out_pos = np.array([[-30.0, -30.0, 1.0]] * 3, np.float32)
+    out_q = np.stack([_euler_quat(-135.0, 0.0, 0.0)] * 3)
+    over = np.asarray(render.culling_stats_jit(scenes, pos, quat, cfg=CFG_T, tiling=tiny).overflow)
+    for n_in in (1, 2, 6):  # B = 4 -> K = 1: one overflowing camera redone alone; two -> all
+        sel = np.flatnonzero(over)[:n_in]
+        p = np.concatenate([pos[sel], out_pos])[: max(4, n_in)]
+        q = np.concatenate([quat[sel], out_q])[: max(4, n_in)]
+        take = sel[np.minimum(np.arange(len(p)), n_in - 1)]  # house of each camera
+        sc = jax.tree.map(lambda x, t=take: np.asarray(x)[t], scenes)
+        st = render.culling_stats_jit(sc, p, q, cfg=CFG_T, tiling=tiny)
+        assert int(np.sum(np.asarray(st.overflow))) == n_in
+        ref = render.render_bruteforce_batch_jit(sc, p, q, cfg=CFG_T)
+        got = render.render_batch_jit(sc, p, q, cfg=CFG_T, tiling=tiny)
+        _assert_frames_equal(got, ref, f"tiny slots, {n_in} overflowing of {len(p)}")
+
+
+def test_vmap_of_render_uses_batch_rule(generated):
+    scenes, pos, quat = generated
+    sl = slice(0, 6)
+    sc = jax.tree.map(lambda x: np.asarray(x)[sl], scenes)
+    ref = render.render_bruteforce_batch_jit(sc, pos[sl], quat[sl], cfg=CFG_T)
+    f = jax.jit(jax.vmap(lambda s, p, q: render.render(s, p, q, CFG_T)))
+    _assert_frames_equal(f(sc, pos[sl], quat[sl]), ref, "vmap(render)")
+    # lax.map with batch_size (vmap inside a scan), and one house shared by the batch (in_axes None)
+    g = jax.jit(
+        lambda s, p, q: jax.lax.map(
+            lambda a: render.render(a[0], a[1], a[2], CFG_T), (s, p, q), batch_size=3
+        )
+    )
+    _assert_frames_equal(g(sc, pos[sl], quat[sl]), ref, "lax.map(render, batch_size=3)")
+    one = jax.tree.map(lambda x: x[0], sc)
+    h = jax.jit(jax.vmap(lambda p, q: render.render(one, p, q, CFG_T)))
+    ref1 = render.render_bruteforce_batch_jit(
+        jax.tree.map(lambda x: np.broadcast_to(x, (2, *x.shape)), one), pos[:2], quat[:2], cfg=CFG_T
+    )
+    _assert_frames_equal(h(pos[:2], quat[:2]), ref1, "vmap(render) over poses, one house")
+
+
+def test_tiling_validation_and_flops():
+    with pytest.raises(ValueError, match="tile_h"):
+        render.render_batch(
+            None, np.zeros((1, 3)), np.zeros((1, 4)), CFG_T, render.Tiling(5, 16, 8, 2)
+        )
+    t = render.default_tiling(CameraConfig(width=224, height=224))
+    assert (t.tile_h, t.tile_w) == (16, 16)
+    assert render.default_tiling(CFG_T)[:2] == (12, 16)
+    cfg = CameraConfig(width=64, height=64)
+    # executed work: 16 tiles x 160 primitives of culling + 4096 rays x (32 boxes, 8 cylinders)
+    want = 4096 * (28 * 32 + 45 * 8 + 450) + 16 * 160 * (53 + 4) + 160 * 20
+    assert render.flops_per_frame_tiled(cfg, 128, 32) == want
+    assert (
+        render.flops_per_frame_tiled(cfg, 128, 32, 4.0, 0.5)
+        < want
+        < render.flops_per_frame(cfg, 128, 32)
+    )

@@ -42,7 +42,37 @@ Per-ray fixed work (rotation, 1/d, planes, the winner's attributes, two room loo
 rooms, patterns, shading) is about ``FLOPS_PER_RAY_FIXED`` = 450. Total per ray
 ~= 28 NB + 45 NC + 450: with the paper budget (NB = 256, NC = 48) ~ 9.8 kFLOP per ray, so a
 224 x 224 frame is ~ 0.49 GFLOP (``flops_per_frame``). None of it is matmul work: compare it
-with the FP32 (non-tensor-core) peak.
+with the FP32 (non-tensor-core) peak. The tiled path's count is :func:`flops_per_frame_tiled`.
+
+Tiles (what :func:`render` does; :func:`render_bruteforce` is the path above)
+---------------------------------------------------------------------------
+Testing every primitive is wasted work: a 16 x 16 pixel tile of a head camera in a generated
+house can be hit by ~3-4 of its ~60 real boxes on average. So per camera the image is cut into
+tiles of ``Tiling.tile_h x tile_w`` pixels (:func:`default_tiling`: the divisor of each side
+nearest ``TILE_PX`` = 16, e.g. 196 tiles at 224 px, 16 at 64 px) and:
+1. Frustum of each tile: 4 side planes through the camera centre and the tile's outer pixel
+   *edges* (half a pixel outside its outermost rays), the near plane (depth 0) and the far
+   plane (z-buffer depth ``max_depth``: rays stop at t = max_depth / cos exactly there).
+2. Conservative p-vertex test of every primitive's AABB (boxes: the box; cylinders: their
+   bounding box), grown by ``CULL_MARGIN`` = 2 cm against float32 rounding; masked (padded)
+   primitives are always culled. A primitive is culled only if it lies entirely outside one
+   plane, so no ray of the tile can hit it within its max_t.
+3. Stable compaction (``lax.top_k`` on distinct integer scores) of the kept primitives into
+   ``BOX_SLOTS`` = 32 box and ``CYL_SLOTS`` = 8 cylinder slots per tile, in increasing index
+   order; their constants are gathered into [tiles, M] arrays and each tile's rays test only
+   those (same elementwise + variadic (min, argmin) reduction, the tile's data broadcast along
+   its rays). Increasing order keeps the first-index tie-break, so the winner, t, normal and
+   every output are bit-identical to the brute-force path (culled primitives could only have
+   won with t > max_t, which is a miss either way; the index of a miss is never read).
+4. Exactness fallback (:func:`_render_many`, decided once per batch, outside any vmap; the
+   custom vmap rule of :func:`render` flattens vmapped calls into one batch so it stays a real
+   branch): if no camera has a tile with more kept primitives than slots, the tiled frames are
+   returned; if 1..K cameras overflow (K = ceil(B / ``FALLBACK_FRACTION_INV``), 1/32 of the
+   batch), those K are gathered and re-rendered by brute force and scattered back; if more than K
+   overflow, the whole batch is rendered by brute force. Always exact; only the speed changes.
+Slots and tile size come from measured statistics (200 free-floor head-camera poses in 10
+generated houses, budget 128 + 32): kept boxes per 16 x 16 tile mean 2.5 (224 px) / 4.2 (64 px),
+max 24 / 36; cameras with a tile over 32 boxes or 8 cylinders: 0% (224 px) / 0.5% (64 px).
 """
 
 from __future__ import annotations
@@ -88,7 +118,9 @@ FLOPS_PER_CYLINDER = 45
 FLOPS_PER_RAY_FIXED = 450
 FLOPS_CULL_PER_TILE_PRIM = 53  # 4 side planes x (3 mul + 2 add + 3 mul + 3 add + compare + and) + 1
 FLOPS_CULL_PER_PRIM = 20  # per camera: c - o (3), depth of centre and extent (10), near/far (7)
-FLOPS_COMPACT_PER_PRIM = 4  # per tile and primitive: score (select, 2 add) + count add; top_k not counted
+FLOPS_COMPACT_PER_PRIM = (
+    4  # per tile and primitive: score (select, 2 add) + count add; top_k not counted
+)
 
 # Tiling (see "Tiles" in the module docstring).
 TILE_PX = 16  # target tile side, pixels (the divisor of each image side nearest to it)
@@ -104,7 +136,35 @@ def flops_per_ray(n_boxes: int, n_cylinders: int) -> int:
 
 
 def flops_per_frame(cfg: CameraConfig, n_boxes: int, n_cylinders: int) -> int:
+    """FLOPs of one brute-force frame (:func:`render_bruteforce`): every ray tests every primitive."""
     return cfg.width * cfg.height * flops_per_ray(n_boxes, n_cylinders)
+
+
+def flops_per_frame_tiled(
+    cfg: CameraConfig,
+    n_boxes: int,
+    n_cylinders: int,
+    kept_boxes: float | None = None,
+    kept_cylinders: float | None = None,
+    tiling: Tiling | None = None,
+) -> float:
+    """FLOPs of one tiled frame (:func:`render` without fallback) in a house of budget
+    (n_boxes, n_cylinders): per tile, culling + compaction of every primitive; per ray, the tests
+    of ``kept_boxes`` / ``kept_cylinders`` primitives + the fixed work; per camera, the per-
+    primitive near/far terms. Leave kept_* None for the work executed (every ray tests all the
+    tile's slots, used or not); pass the measured mean kept counts (:func:`culling_summary`) for
+    the useful work.
+    """
+    tiling = tiling or default_tiling(cfg)
+    mb = min(tiling.box_slots, n_boxes) if kept_boxes is None else kept_boxes
+    mc = min(tiling.cyl_slots, n_cylinders) if kept_cylinders is None else kept_cylinders
+    rays = cfg.width * cfg.height
+    tiles = rays // (tiling.tile_h * tiling.tile_w)
+    n = n_boxes + n_cylinders
+    per_tile = n * (FLOPS_CULL_PER_TILE_PRIM + FLOPS_COMPACT_PER_PRIM)
+    return rays * (FLOPS_PER_BOX * mb + FLOPS_PER_CYLINDER * mc + FLOPS_PER_RAY_FIXED) + (
+        tiles * per_tile + n * FLOPS_CULL_PER_PRIM
+    )
 
 
 class Hit(NamedTuple):
@@ -435,6 +495,8 @@ def _shade(
     rgb = jnp.clip(base * pattern_factor(pat, ca, cb) * light, 0.0, 1.0)  # [3]
     rgb = jnp.where(hit, rgb, 0.0)
     return Hit(t=t, normal=normal, kind=kind, index=index, rgb=rgb, obj=obj, cat=cat, region=region)
+
+
 # ---------------------------------------------------------------------------------------------
 # Tiles: frusta, culling, compaction
 # ---------------------------------------------------------------------------------------------
@@ -585,7 +647,12 @@ def _cull(scene: sa.SceneArrays, cam: _Camera, cfg: CameraConfig, tiling: Tiling
     bc = scene.box_center.astype(jnp.float32)  # [NB, 3]
     bh = scene.box_half.astype(jnp.float32) + CULL_MARGIN  # [NB, 3]
     keep_b = _keep(
-        planes_w, fwd, cam.pos, md, [bc[:, k] for k in range(3)], [bh[:, k] for k in range(3)],
+        planes_w,
+        fwd,
+        cam.pos,
+        md,
+        [bc[:, k] for k in range(3)],
+        [bh[:, k] for k in range(3)],
         scene.box_mask,
     )  # [T, NB]
     cc = scene.cyl_center.astype(jnp.float32)  # [NC, 3]
@@ -646,7 +713,11 @@ def render_bruteforce_batch(
 
 
 def _render_tiled_one(
-    scene: sa.SceneArrays, cam_pos: jax.Array, cam_quat: jax.Array, cfg: CameraConfig, tiling: Tiling
+    scene: sa.SceneArrays,
+    cam_pos: jax.Array,
+    cam_quat: jax.Array,
+    cfg: CameraConfig,
+    tiling: Tiling,
 ) -> tuple[Frame, jax.Array]:
     """Tiled render of one camera -> (Frame, overflow [] bool). Exact when not overflow."""
     h, w, th, tw = cfg.height, cfg.width, tiling.tile_h, tiling.tile_w
@@ -677,7 +748,11 @@ def _render_tiled_one(
 
 
 def _render_many(
-    scenes: sa.SceneArrays, cam_pos: jax.Array, cam_quat: jax.Array, cfg: CameraConfig, tiling: Tiling
+    scenes: sa.SceneArrays,
+    cam_pos: jax.Array,
+    cam_quat: jax.Array,
+    cfg: CameraConfig,
+    tiling: Tiling,
 ) -> Frame:
     """B cameras (leading axis B on every leaf): tiled render, exact fallback for overflow.
 
@@ -710,7 +785,7 @@ def _render_many(
     return lax.switch(branch, (keep, fix_some, fix_all), frames)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _many_fn(cfg: CameraConfig, tiling: Tiling):
     """:func:`_render_many` with a vmap rule: ``vmap`` (also nested, or ``lax.map`` with
     batch_size) of it flattens the new batch axis into B, so the fallback branch stays a branch
@@ -724,7 +799,9 @@ def _many_fn(cfg: CameraConfig, tiling: Tiling):
     def _rule(axis_size, in_batched, scenes, cam_pos, cam_quat):
         args = (scenes, cam_pos, cam_quat)
         args = jax.tree.map(
-            lambda x, bt: x if bt else jnp.broadcast_to(x, (axis_size, *x.shape)), args, tuple(in_batched)
+            lambda x, bt: x if bt else jnp.broadcast_to(x, (axis_size, *x.shape)),
+            args,
+            tuple(in_batched),
         )
         flat = jax.tree.map(lambda x: x.reshape(x.shape[0] * x.shape[1], *x.shape[2:]), args)
         out = many(*flat)
