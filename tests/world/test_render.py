@@ -402,11 +402,11 @@ def test_camera_pose_mounts():
     assert not np.allclose(np.asarray(head), np.asarray(mast))
     np.testing.assert_allclose(np.asarray(head), [0.33, 0.0, 0.04], atol=1e-7)
     np.testing.assert_allclose(np.asarray(mast), [0.0, 0.0, 0.5], atol=1e-7)
-    # trunk yawed +90 degrees at (1, 2, 0.3): the head camera sits 0.3 m along world +y
+    # trunk yawed +90 degrees at (1, 2, 0.3): the head camera sits 0.33 m along world +y, 4 cm up
     pos, _ = camera.camera_pose(
         np.array([1.0, 2.0, 0.3], np.float32), quat_ypr(90.0).astype(np.float32), "head"
     )
-    np.testing.assert_allclose(np.asarray(pos), [1.0, 2.3, 0.35], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(pos), [1.0, 2.33, 0.34], atol=1e-6)
     with pytest.raises(ValueError, match="camera.mount"):
         camera.camera_pose(zero, ident, "belly")
     k = camera.intrinsics(CFG)
