@@ -45,6 +45,7 @@ def git_commit() -> str:
         ).stdout.strip()
         return out.stdout.strip() + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
+        # the GPU machine gets a copy of the tree without .git: pass VLN_COMMIT=<hash> there
         return os.environ.get("VLN_COMMIT", "unknown")
 
 

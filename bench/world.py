@@ -84,7 +84,9 @@ def render_part(houses, poses, resolutions, batches, reps: int) -> list[dict]:
         for batch in batches:
             scenes, pose = env_batch(houses, poses, batch)
             cp, cq = camera_poses(pose, "head")
-            chunk = max(1, min(batch, (1 << 22) // (res * res)))
+            # a power of two near 4M rays per chunk, dividing the batch
+            chunk = 1 << max(0, ((1 << 22) // (res * res)).bit_length() - 1)
+            chunk = min(chunk, batch)
             while batch % chunk:
                 chunk //= 2
             stats = render.culling_summary(render.culling_stats_jit(scenes, cp, cq, cfg=cam))
