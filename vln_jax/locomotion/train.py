@@ -1,0 +1,210 @@
+"""Train the Go2 joystick policy with brax PPO (the only module that touches flax / optax).
+
+Writes into ``out_dir``:
+  policy.npz          the policy (vln_jax.locomotion.policy format), rewritten at every eval
+  policy.config.json  the full LocomotionTrainConfig
+  log.jsonl           one line per eval: steps, reward, every reward term, wall time
+  reward.png          the eval reward curve
+  tb/                 TensorBoard events (if tensorboardX is installed)
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+from vln_jax.locomotion import env as env_lib
+from vln_jax.locomotion import policy as policy_lib
+from vln_jax.locomotion.config import REWARD_TERMS, LocomotionTrainConfig, save_json, to_dict
+
+
+def network_factory(cfg: LocomotionTrainConfig):  # noqa: ANN201
+    from brax.training.agents.ppo import networks as ppo_networks
+    from flax import linen
+
+    acts = {"swish": linen.swish, "relu": linen.relu, "tanh": linen.tanh, "elu": linen.elu}
+    return functools.partial(
+        ppo_networks.make_ppo_networks,
+        policy_hidden_layer_sizes=tuple(cfg.ppo.policy_hidden_layer_sizes),
+        value_hidden_layer_sizes=tuple(cfg.ppo.value_hidden_layer_sizes),
+        activation=acts[cfg.ppo.activation],
+        policy_obs_key="state",
+        value_obs_key="privileged_state" if cfg.ppo.privileged_critic else "state",
+    )
+
+
+def policy_meta(cfg: LocomotionTrainConfig, steps: int) -> dict[str, Any]:
+    return {
+        "action_scale": cfg.env.action_scale,
+        "obs_layout": [[n, s] for n, s in env_lib.OBS_LAYOUT],
+        "obs_key": "state",
+        "home_ctrl": [float(x) for x in env_lib.robot.HOME_CTRL],
+        "ctrl_dt": cfg.env.ctrl_dt,
+        "env_steps": int(steps),
+        "config": to_dict(cfg),
+    }
+
+
+def _write_json_line(path: str, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record, sort_keys=True) + "\n")
+        f.flush()
+
+
+def plot_rewards(log_path: str, png_path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in open(log_path) if line.strip()]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot([r["steps"] for r in rows], [r["reward"] for r in rows], marker="o")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("eval episode reward")
+    ax.set_title("Go2 joystick PPO")
+    ax.grid(True, alpha=0.3)
+    tmp = png_path + ".tmp.png"
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, png_path)
+
+
+def _patch_jax_for_brax() -> None:
+    """brax 0.14.2 calls ``jax.device_put_replicated``, which jax 0.10 removed (it raises).
+
+    Install the documented drop-in (stack copies along a new device axis, then put them on
+    the devices) unless jax still has a working one.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    try:
+        jax.device_put_replicated  # noqa: B018
+        return
+    except AttributeError:
+        pass
+
+    def device_put_replicated(x, devices):  # noqa: ANN001, ANN202
+        n = len(devices)
+        sharding = jax.sharding.PmapSharding.default((n,), 0, devices) if n > 1 else None
+        stacked = jax.tree.map(lambda a: jnp.stack([jnp.asarray(a)] * n), x)
+        return jax.device_put(stacked, sharding) if sharding is not None else stacked
+
+    jax.device_put_replicated = device_put_replicated
+
+
+def train(cfg: LocomotionTrainConfig, out_dir: str, progress: bool = True) -> dict[str, Any]:
+    """Run brax PPO on the joystick env; returns paths and the last eval metrics."""
+    import jax
+    from brax.training.agents.ppo import train as ppo
+
+    _patch_jax_for_brax()
+    os.makedirs(out_dir, exist_ok=True)
+    paths = {
+        "policy": os.path.join(out_dir, "policy.npz"),
+        "config": os.path.join(out_dir, "policy.config.json"),
+        "log": os.path.join(out_dir, "log.jsonl"),
+        "png": os.path.join(out_dir, "reward.png"),
+    }
+    save_json(cfg, paths["config"])
+    if os.path.exists(paths["log"]):
+        os.replace(paths["log"], paths["log"] + ".prev")
+
+    houses = env_lib.make_houses(cfg.env)
+    env = env_lib.JoystickEnv(cfg.env, houses)
+
+    writer = None
+    try:
+        from tensorboardX import SummaryWriter
+
+        writer = SummaryWriter(os.path.join(out_dir, "tb"))
+    except ImportError:
+        pass
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.ppo.num_timesteps, unit="step", unit_scale=True, desc="ppo")
+    t0 = time.time()
+    last: dict[str, Any] = {}
+
+    def progress_fn(steps: int, metrics: dict) -> None:
+        rec: dict[str, Any] = {
+            "steps": int(steps),
+            "wall_s": time.time() - t0,
+            "reward": float(metrics.get("eval/episode_reward", np.nan)),
+            "reward_std": float(metrics.get("eval/episode_reward_std", np.nan)),
+        }
+        for term in REWARD_TERMS:
+            rec[f"reward/{term}"] = float(metrics.get(f"eval/episode_{term}", np.nan))
+        for k in (
+            "training/sps",
+            "eval/avg_episode_length",
+            "training/policy_loss",
+            "training/v_loss",
+            "training/entropy_loss",
+        ):
+            if k in metrics:
+                rec[k] = float(metrics[k])
+        _write_json_line(paths["log"], rec)
+        plot_rewards(paths["log"], paths["png"])
+        if writer is not None:
+            for k, v in rec.items():
+                if k != "steps" and np.isfinite(v):
+                    writer.add_scalar(k, v, int(steps))
+            writer.flush()
+        if bar is not None:
+            bar.n = min(int(steps), cfg.ppo.num_timesteps)
+            bar.set_postfix(reward=f"{rec['reward']:.2f}")
+            bar.refresh()
+        last.clear()
+        last.update(rec)
+
+    def save_fn(steps: int, make_policy, params) -> None:  # noqa: ANN001
+        p = policy_lib.from_brax(params[0], params[1], cfg.ppo.activation)
+        policy_lib.save_policy(paths["policy"], p, policy_meta(cfg, steps))
+
+    p = cfg.ppo
+    _, params, _ = ppo.train(
+        environment=env,
+        num_timesteps=p.num_timesteps,
+        num_evals=p.num_evals,
+        episode_length=cfg.env.episode_length,
+        num_envs=p.num_envs,
+        num_eval_envs=p.num_eval_envs,
+        batch_size=p.batch_size,
+        unroll_length=p.unroll_length,
+        num_minibatches=p.num_minibatches,
+        num_updates_per_batch=p.num_updates_per_batch,
+        num_resets_per_eval=p.num_resets_per_eval,
+        learning_rate=p.learning_rate,
+        entropy_cost=p.entropy_cost,
+        discounting=p.discounting,
+        gae_lambda=p.gae_lambda,
+        reward_scaling=p.reward_scaling,
+        clipping_epsilon=p.clipping_epsilon,
+        max_grad_norm=p.max_grad_norm,
+        normalize_observations=p.normalize_observations,
+        deterministic_eval=p.deterministic_eval,
+        action_repeat=1,
+        network_factory=network_factory(cfg),
+        seed=p.seed,
+        progress_fn=progress_fn,
+        policy_params_fn=save_fn,
+        use_pmap_on_reset=jax.local_device_count() > 1,
+    )
+    save_fn(last.get("steps", p.num_timesteps), None, params)
+    if bar is not None:
+        bar.n = cfg.ppo.num_timesteps
+        bar.close()
+    if writer is not None:
+        writer.close()
+    if not os.path.exists(paths["png"]) and os.path.exists(paths["log"]):
+        plot_rewards(paths["log"], paths["png"])
+    return {**paths, "last": last}
