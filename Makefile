@@ -10,7 +10,7 @@ export JAX_DEFAULT_MATMUL_PRECISION ?= highest
 export MUJOCO_GL ?= disable
 export PYTHONUNBUFFERED := 1
 
-.PHONY: setup test demo bench lint scene clean
+.PHONY: setup test demo bench lint scene locomotion clean
 
 setup: $(STAMP)
 
@@ -34,6 +34,10 @@ bench: setup
 
 lint: setup
 	$(VPY) -m ruff check vln_jax experiments tests bench
+
+# brax PPO for the Go2 joystick policy (GPU; ~15 min on one H100 is the target)
+locomotion: setup
+	$(VPY) -m experiments.train_locomotion --out data/policies/go2_joystick
 
 scene: setup
 	$(VPY) -m experiments.scene --seed 3 --out out/scene_3 --frames 4
