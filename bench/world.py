@@ -70,7 +70,7 @@ def chunked(fn, scenes, cam_pos, cam_quat, chunk: int):
     return jax.tree.map(lambda x: x.reshape(b, *x.shape[2:]), out)
 
 
-def render_part(houses, poses, resolutions, batches, reps: int) -> list[dict]:
+def render_part(houses, poses, resolutions, batches, reps: int, pallas: bool = False) -> list[dict]:
     """Tiled (culling) renderer vs the brute-force renderer, same houses, poses and run."""
     from vln_jax.world import render
 
@@ -94,6 +94,13 @@ def render_part(houses, poses, resolutions, batches, reps: int) -> list[dict]:
                 "tiled": lambda s, p, q: render.render_batch(s, p, q, cam),
                 "bruteforce": lambda s, p, q: render.render_bruteforce_batch(s, p, q, cam),
             }
+            if pallas:
+                from vln_jax.world import render_pallas as rp
+
+                for tiled in (True, False):
+                    impls[f"pallas_{'tiled' if tiled else 'brute'}"] = lambda s, p, q, t=tiled: (
+                        rp.render_pallas_batch(s, p, q, cam, tiled=t)
+                    )
             outs = {}
             for impl, f in impls.items():
                 fn = jax.jit(lambda s, p, q, f=f: chunked(f, s, p, q, chunk))
@@ -113,6 +120,22 @@ def render_part(houses, poses, resolutions, batches, reps: int) -> list[dict]:
                         )
                         * fps
                     )
+                elif impl.startswith("pallas"):
+                    from vln_jax.world import render_pallas as rp
+
+                    tiled = impl == "pallas_tiled"
+                    executed = rp.cost_per_frame(cam, nb, nc, tiled=tiled)["flops"] * fps
+                    useful = (
+                        rp.cost_per_frame(
+                            cam,
+                            nb,
+                            nc,
+                            tiled=tiled,
+                            kept_boxes=stats["boxes_per_tile_mean"] if tiled else None,
+                            kept_cylinders=stats["cylinders_per_tile_mean"] if tiled else None,
+                        )["flops"]
+                        * fps
+                    )
                 else:
                     executed = useful = render.flops_per_frame(cam, nb, nc) * fps
                 rows.append(
@@ -123,7 +146,7 @@ def render_part(houses, poses, resolutions, batches, reps: int) -> list[dict]:
                         "frames_per_s": fps,
                         "rays_per_s": rays,
                         "ray_prim_tests_per_s": rays * (nb + nc + 2)
-                        if impl == "bruteforce"
+                        if impl in ("bruteforce", "pallas_brute")
                         else rays
                         * (stats["boxes_per_tile_mean"] + stats["cylinders_per_tile_mean"] + 2),
                         "executed_tflops": executed / 1e12,
@@ -138,11 +161,17 @@ def render_part(houses, poses, resolutions, batches, reps: int) -> list[dict]:
                     }
                 )
                 print(rows[-1], flush=True)
-            same = all(
-                bool(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True))
-                for a, b in zip(outs["tiled"], outs["bruteforce"])
-            )
-            rows[-1]["tiled_equals_bruteforce"] = rows[-2]["tiled_equals_bruteforce"] = same
+            ref = outs["bruteforce"]
+            for row in rows[-len(impls) :]:
+                out = outs[row["impl"]]
+                row["tiled_equals_bruteforce"] = all(
+                    bool(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True))
+                    for a, b in zip(out, ref)
+                )
+                if row["impl"].startswith("pallas"):
+                    from vln_jax.world import render_pallas as rp
+
+                    row["differences_vs_bruteforce"] = rp.compare_frames(out, ref)
     return rows
 
 
@@ -262,6 +291,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--houses", type=int, default=16)
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--resolutions", default="64,128,224")
+    p.add_argument("--pallas", action="store_true", help="also time the fused Pallas kernels (GPU)")
     p.add_argument("--render-batches", default="1024,4096")
     p.add_argument("--physics-batches", default="1024,4096,8192,16384")
     p.add_argument(
@@ -280,7 +310,12 @@ def main(argv: list[str] | None = None) -> None:
     payload = {"config": {"world": to_dict(cfg), "args": vars(args)}, "house_generation_s": gen_s}
     if args.part in ("render", "all"):
         rows = render_part(
-            houses, poses, ints(args.resolutions), ints(args.render_batches), args.reps
+            houses,
+            poses,
+            ints(args.resolutions),
+            ints(args.render_batches),
+            args.reps,
+            pallas=args.pallas,
         )
         print_table(
             rows,
