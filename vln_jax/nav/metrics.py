@@ -87,7 +87,7 @@ def long_horizon_metrics(
         sr.append(float(s.all()))
         csr.append(float(terms.sum() / n**2))
         cgt.append(float((w * terms).sum() / n))
-        for si, nei, gti in zip(s, ne_j, gt_j):
+        for nei, gti in zip(ne_j, gt_j):
             tars.append(0.0 if nei is None or gti is None else tar(float(nei), float(gti), d_s))
         n_sub += n
         n_succ += int(s.sum())
