@@ -1,0 +1,64 @@
+"""Task sampling: R2R-style episodes and LH-VLN long-horizon tasks on generated houses."""
+
+import numpy as np
+import pytest
+
+from vln_jax.config import ConfigError, GeodesicConfig
+from vln_jax.nav.tasks import Sampler, TaskConfig, sample_long_horizon, sample_r2r
+from vln_jax.world import geodesic
+from vln_jax.world.scene import generate_house
+
+GEO = GeodesicConfig()
+
+
+@pytest.fixture(scope="module")
+def sampler():
+    return Sampler(generate_house(1), TaskConfig(), GEO)
+
+
+def test_r2r_episodes_in_range_and_reachable(sampler):
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        ep = sample_r2r(sampler, rng)
+        assert 3.0 <= ep.geodesic_distance <= 20.0
+        i, j = np.asarray(geodesic.world_to_cell(np.asarray(ep.start[:2], np.float32), sampler.grid.origin, GEO))
+        assert sampler.free[i, j], "start must be on free floor"
+        assert ep.goal_name == sampler.house.objects[ep.goal_object].name
+        assert ep.goal_region == sampler.house.rooms[sampler.house.objects[ep.goal_object].room].name
+
+
+def test_r2r_deterministic_per_rng(sampler):
+    a = sample_r2r(sampler, np.random.default_rng(7))
+    b = sample_r2r(sampler, np.random.default_rng(7))
+    assert a == b
+
+
+def test_impossible_distance_range_fails_clearly():
+    s = Sampler(generate_house(1), TaskConfig(min_distance=80.0, max_distance=90.0, attempts=20), GEO)
+    with pytest.raises(ConfigError, match="task.min_distance"):
+        sample_r2r(s, np.random.default_rng(0))
+
+
+def test_long_horizon_task_structure(sampler):
+    rng = np.random.default_rng(3)
+    h = sampler.house
+    for _ in range(3):
+        t = sample_long_horizon(sampler, rng)
+        assert 2 <= len(t.targets) <= 4 and len(set(t.target_regions)) <= 2
+        kinds = [k for k, _ in t.subtasks]
+        assert kinds.count("Move_to") == len(t.targets)
+        assert kinds.count("Grab") == 1 and kinds.count("Release") == 1
+        grab = kinds.index("Grab")
+        assert h.objects[t.targets[[k for k, _ in t.subtasks][:grab].count("Move_to") - 1]].portable
+        assert kinds.index("Release") > grab
+        assert all(3.0 <= d <= 20.0 for d in t.gt_distances)
+        assert t.instruction.startswith(("Take the", "Go to the")) and t.instruction.endswith(".")
+
+
+def test_bad_task_config():
+    with pytest.raises(ConfigError, match="task.task"):
+        TaskConfig(task="fetch")
+    with pytest.raises(ConfigError, match="task.max_distance"):
+        TaskConfig(min_distance=5.0, max_distance=4.0)
+    with pytest.raises(ConfigError, match="task.max_subtasks"):
+        TaskConfig(min_subtasks=3, max_subtasks=2)

@@ -1,0 +1,196 @@
+"""Task sampling on a procedural house: R2R-style episodes and LH-VLN long-horizon tasks.
+
+R2R-style: a start pose on reachable free floor, a goal object (its goal set: free cells within
+``goal_radius`` of its footprint), the start's geodesic distance to that set in
+[``min_distance``, ``max_distance``]. Long-horizon: the LH-VLN form, e.g. "take the bag in the
+bedroom to the desk in the office" = Move_to('bag_0'), Grab('bag'), Move_to('desk_4'),
+Release('bag'): 2-4 navigation subtasks whose targets lie in 1-2 regions, a portable object for
+every Grab. Host-side (numpy + the jitted geodesics); deterministic per rng.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+import numpy as np
+
+from vln_jax.config import ConfigError, GeodesicConfig, _check_choice, _check_float, _check_int
+from vln_jax.world import geodesic
+from vln_jax.world.scene import House
+
+TASK_TYPES = ("r2r", "long_horizon")
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    SECTION = "task"
+    task: str = "r2r"
+    min_distance: float = 3.0  # metres, geodesic start -> goal set (R2R) / per subtask (LH)
+    max_distance: float = 20.0
+    goal_radius: float = 1.0  # metres: the goal set of an object
+    min_subtasks: int = 2
+    max_subtasks: int = 4
+    max_regions: int = 2  # distinct regions among a long-horizon task's targets
+    attempts: int = 200  # random draws before giving up on a house
+
+    def __post_init__(self) -> None:
+        _check_choice(self, "task", TASK_TYPES)
+        _check_float(self, "min_distance", 0.0, 100.0)
+        _check_float(self, "max_distance", 0.0, 100.0, lo_open=True)
+        if self.max_distance <= self.min_distance:
+            raise ConfigError(f"task.max_distance={self.max_distance}: must be > task.min_distance={self.min_distance}")
+        _check_float(self, "goal_radius", 0.1, 5.0)
+        _check_int(self, "min_subtasks", 1, 4)
+        _check_int(self, "max_subtasks", self.min_subtasks, 4)
+        _check_int(self, "max_regions", 1, 8)
+        _check_int(self, "attempts", 1, 100000)
+
+
+@dataclass(frozen=True)
+class Episode:
+    """An R2R-style episode (or one navigation subtask of a long-horizon task)."""
+
+    house_seed: int
+    start: tuple[float, float, float]  # x, y, yaw (radians), world frame
+    goal_object: int  # object id
+    goal_name: str  # e.g. "sofa_3"
+    goal_region: str  # room name
+    goal_position: tuple[float, float, float]  # object bounding-box centre
+    geodesic_distance: float  # metres from the start to the goal set
+
+
+@dataclass(frozen=True)
+class LongHorizonTask:
+    house_seed: int
+    start: tuple[float, float, float]
+    instruction: str  # the task instruction
+    subtasks: tuple[tuple[str, str], ...]  # (("Move_to", "bag_0"), ("Grab", "bag"), ...)
+    targets: tuple[int, ...]  # object id of each navigation subtask
+    target_regions: tuple[str, ...]
+    gt_distances: tuple[float, ...]  # geodesic metres of each navigation subtask
+    kind: str = "deliver"
+    meta: dict = field(default_factory=dict)
+
+
+class Sampler:
+    """Per-house cache of goal sets and distance fields, and the task draws."""
+
+    def __init__(self, house: House, cfg: TaskConfig, geo: GeodesicConfig):
+        self.house, self.cfg, self.geo = house, cfg, geo
+        self.grid = geodesic.occupancy_grid(house.to_arrays(), geo)
+        self.free = np.asarray(self.grid.free)
+        self.centers = np.asarray(geodesic.cell_centers(self.grid.origin, geo))
+        self._fields: dict[int, np.ndarray] = {}
+
+    def field(self, obj: int) -> np.ndarray:
+        if obj not in self._fields:
+            o = self.house.objects[obj]
+            goal = geodesic.goal_mask_object(self.grid, jnp.asarray(o.center), jnp.asarray(o.half),
+                                             self.cfg.goal_radius, self.geo)
+            self._fields[obj] = np.asarray(geodesic.distance_field(self.grid, goal, self.geo))
+        return self._fields[obj]
+
+    def distance_from(self, obj: int, xy: np.ndarray) -> float:
+        f = self.field(obj)
+        i, j = np.asarray(geodesic.world_to_cell(jnp.asarray(xy, jnp.float32), self.grid.origin, self.geo))
+        return float(f[i, j])
+
+    def goal_cell(self, obj: int, rng: np.random.Generator) -> np.ndarray:
+        """A reachable cell of the object's goal set (where a subtask ends)."""
+        f = self.field(obj)
+        cells = np.argwhere(f <= 1e-6)
+        return self.centers[tuple(cells[rng.integers(len(cells))])]
+
+    def start_for(self, obj: int, rng: np.random.Generator, lo: float, hi: float) -> np.ndarray | None:
+        f = self.field(obj)
+        cells = np.argwhere(np.isfinite(f) & (f >= lo) & (f <= hi))
+        if len(cells) == 0:
+            return None
+        return self.centers[tuple(cells[rng.integers(len(cells))])]
+
+
+def _region_name(house: House, obj: int) -> str:
+    return house.rooms[house.objects[obj].room].name
+
+
+def sample_r2r(sampler: Sampler, rng: np.random.Generator) -> Episode:
+    h, cfg = sampler.house, sampler.cfg
+    if not h.objects:
+        raise ConfigError(f"task: house {h.seed} has no objects to navigate to")
+    for _ in range(cfg.attempts):
+        obj = int(rng.integers(len(h.objects)))
+        xy = sampler.start_for(obj, rng, cfg.min_distance, cfg.max_distance)
+        if xy is None:
+            continue
+        yaw = float(rng.uniform(-np.pi, np.pi))
+        o = h.objects[obj]
+        return Episode(h.seed, (float(xy[0]), float(xy[1]), yaw), obj, o.name, _region_name(h, obj),
+                       tuple(float(v) for v in o.center), sampler.distance_from(obj, xy))
+    raise ConfigError(
+        f"task.min_distance={cfg.min_distance}, task.max_distance={cfg.max_distance}: house {h.seed} has no "
+        f"start within this geodesic range of any object after {cfg.attempts} draws; widen the range")
+
+
+def _nice(name: str) -> str:
+    parts = name.split("_")
+    if parts[-1].isdigit():
+        parts = parts[:-1]
+    return " ".join(parts)
+
+
+def sample_long_horizon(sampler: Sampler, rng: np.random.Generator) -> LongHorizonTask:
+    """A deliver task (Move_to(portable), Grab, Move_to(place), Release) optionally followed or
+    preceded by visits, with 2-4 navigation subtasks over at most ``max_regions`` regions."""
+    h, cfg = sampler.house, sampler.cfg
+    portables = [o.id for o in h.objects if o.portable]
+    fixed = [o.id for o in h.objects if not o.portable]
+    if not portables or not fixed:
+        raise ConfigError(f"task: house {h.seed} needs a portable and a fixed object for a long-horizon task")
+    for _ in range(cfg.attempts):
+        n_nav = int(rng.integers(cfg.min_subtasks, cfg.max_subtasks + 1))
+        bag = int(rng.choice(portables))
+        place = int(rng.choice(fixed))
+        extra = [int(v) for v in rng.choice(fixed, size=max(0, n_nav - 2), replace=True)]
+        targets = [bag, place] + extra if rng.uniform() < 0.5 else extra + [bag, place]
+        targets = targets[:n_nav] if n_nav >= 2 else [bag]
+        if len(set(targets)) != len(targets):
+            continue
+        regions = [_region_name(h, t) for t in targets]
+        if len(set(regions)) > cfg.max_regions:
+            continue
+        start = sampler.start_for(targets[0], rng, cfg.min_distance, cfg.max_distance)
+        if start is None:
+            continue
+        dists = [sampler.distance_from(targets[0], start)]
+        here = sampler.goal_cell(targets[0], rng)
+        ok = True
+        for t in targets[1:]:
+            d = sampler.distance_from(t, here)
+            if not (cfg.min_distance <= d <= cfg.max_distance):
+                ok = False
+                break
+            dists.append(d)
+            here = sampler.goal_cell(t, rng)
+        if not ok:
+            continue
+        subtasks: list[tuple[str, str]] = []
+        for t in targets:
+            subtasks.append(("Move_to", h.objects[t].name))
+            if t == bag:
+                subtasks.append(("Grab", h.objects[bag].category))
+            if t == place and bag in targets:
+                subtasks.append(("Release", h.objects[bag].category))
+        b, p = h.objects[bag], h.objects[place]
+        deliver = f"take the {_nice(b.category)} in the {_nice(_region_name(h, bag))} to the {_nice(p.category)} in the {_nice(_region_name(h, place))}"
+        visits = [f"go to the {_nice(h.objects[t].category)} in the {_nice(_region_name(h, t))}" for t in extra]
+        parts = [deliver, *visits] if targets[0] == bag else [*visits, deliver]
+        text = ", then ".join(parts)
+        text = text[0].upper() + text[1:] + "."
+        return LongHorizonTask(h.seed, (float(start[0]), float(start[1]), float(rng.uniform(-np.pi, np.pi))), text,
+                               tuple(subtasks), tuple(targets), tuple(regions), tuple(dists),
+                               kind="deliver" if not extra else "deliver+visit")
+    raise ConfigError(
+        f"task: house {h.seed} gave no long-horizon task with {cfg.min_subtasks}-{cfg.max_subtasks} subtasks "
+        f"over <= {cfg.max_regions} regions and per-subtask distances in [{cfg.min_distance}, {cfg.max_distance}] m "
+        f"after {cfg.attempts} draws; widen task.max_regions or the distance range")
