@@ -1,0 +1,72 @@
+"""Optimizer config of the navigator training stage (``vln_jax.train.optim`` / ``schedules``).
+
+Defaults are the source work's (Recurrent-VLN-BERT-Isaac): AdamW lr 1e-5, betas (0.9, 0.999),
+eps 1e-8, weight decay 0.01 (PyTorch's AdamW default), global-norm clip 40, cosine annealing
+with a period of 100 iterations down to 0 (``CosineAnnealingLR(T_max=100, eta_min=0)`` stepped
+once per iteration, which is periodic: down over 100 steps, back up over the next 100).
+
+Frozen and checked in ``__post_init__``; a bad value raises :class:`ConfigError` naming the
+field (``optim.<name>``) and the accepted range.
+"""
+
+from __future__ import annotations
+
+import math
+import typing
+from dataclasses import dataclass
+
+from vln_jax.config import ConfigError, _check_choice, _check_float, _check_int
+
+SCHEDULES: tuple[str, ...] = ("cosine_periodic", "warmup_cosine", "constant")
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """AdamW (decoupled weight decay on matrices only) + global-norm clipping + an lr schedule.
+
+    eps convention: PyTorch's / optax's default, eps OUTSIDE the square root and added to the
+    bias-corrected second moment's root: ``update = m_hat / (sqrt(v_hat) + eps)``.
+    """
+
+    SECTION: typing.ClassVar[str] = "optim"
+    lr: float = 1e-5  # peak / base learning rate
+    betas: tuple[float, float] = (0.9, 0.999)  # (beta1, beta2), each in [0, 1)
+    eps: float = 1e-8  # added to sqrt(v_hat) (outside the root), PyTorch/optax convention
+    weight_decay: float = 0.01  # decoupled: p -= lr * weight_decay * p, matrices (ndim >= 2) only
+    clip_norm: float | None = 40.0  # global L2 norm of the gradients; None = no clipping
+    schedule: str = "cosine_periodic"  # one of SCHEDULES
+    period: int = 100  # steps from lr down to min_lr ("cosine_periodic": T_max)
+    min_lr: float = 0.0  # floor of the cosine schedules (eta_min / end value)
+    warmup_steps: int = 0  # "warmup_cosine": linear ramp 0 -> lr over this many steps
+    total_steps: int | None = None  # "warmup_cosine": cosine reaches min_lr here (required)
+
+    def __post_init__(self) -> None:
+        _check_float(self, "lr", 0.0, 10.0, lo_open=True)
+        b = self.betas
+        if not (isinstance(b, tuple) and len(b) == 2):
+            raise ConfigError(f"optim.betas={b!r}: must be a pair (beta1, beta2), each in [0, 1)")
+        for i, v in enumerate(b):
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            if not (ok and 0.0 <= v < 1.0):
+                raise ConfigError(f"optim.betas[{i}]={v!r}: must be a finite number in [0, 1)")
+        _check_float(self, "eps", 0.0, 1.0, lo_open=True)
+        _check_float(self, "weight_decay", 0.0, 10.0)
+        if self.clip_norm is not None:
+            _check_float(self, "clip_norm", 0.0, 1e9, lo_open=True)
+        _check_choice(self, "schedule", SCHEDULES)
+        _check_int(self, "period", 1, 10**9)
+        _check_float(self, "min_lr", 0.0, self.lr)
+        _check_int(self, "warmup_steps", 0, 10**9)
+        if self.total_steps is not None:
+            _check_int(self, "total_steps", 1, 10**9)
+        if self.schedule == "warmup_cosine":
+            if self.total_steps is None or self.total_steps <= self.warmup_steps:
+                raise ConfigError(
+                    f"optim.total_steps={self.total_steps!r}: schedule='warmup_cosine' needs an "
+                    f"integer > optim.warmup_steps={self.warmup_steps}"
+                )
+        elif self.warmup_steps != 0:
+            raise ConfigError(
+                f"optim.warmup_steps={self.warmup_steps}: only used by schedule='warmup_cosine' "
+                f"(schedule={self.schedule!r}); must be 0"
+            )
