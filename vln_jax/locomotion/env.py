@@ -111,6 +111,14 @@ def _body_frame(data: mjx.Data) -> tuple[jax.Array, jax.Array, jax.Array]:
     return gyro, gravity, linvel
 
 
+def policy_observation(data: mjx.Data, last_act: jax.Array, command: jax.Array) -> jax.Array:
+    """The policy's noise-free observation ``state`` [45] (OBS_LAYOUT) for one robot: what the
+    navigation env feeds the shipped policy. last_act [12] in [-1, 1]; command [3]."""
+    gyro, gravity, _ = _body_frame(data)
+    jpos = data.qpos[7:19] - jnp.asarray(robot.HOME_JOINTS, jnp.float32)
+    return jnp.concatenate([gyro, gravity, jpos, data.qvel[6:18], last_act, command]).astype(jnp.float32)
+
+
 class JoystickEnv(Env):
     """Go2 velocity tracking on flat floor and in furnished houses."""
 

@@ -1,0 +1,110 @@
+"""The navigation env's mechanics with a standing policy (all-zero weights: joint targets = home).
+
+The walking behaviour needs the trained locomotion policy (the Locomotion issue); here: arrival,
+stop / subtasks, the step budget, bookkeeping, rendering, and batching.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vln_jax.config import CameraConfig, GeodesicConfig, PhysicsConfig
+from vln_jax.locomotion.policy import PolicyParams
+from vln_jax.nav import env as nav
+from vln_jax.nav.expert import FORWARD, STOP
+from vln_jax.world import geodesic, physics
+from vln_jax.world.scene import generate_house
+
+GEO = GeodesicConfig()
+CAM = CameraConfig(width=16, height=16)
+
+
+def standing_policy():
+    z = lambda *s: jnp.zeros(s, jnp.float32)
+    return PolicyParams(z(45), jnp.ones(45, jnp.float32), (z(45, 8), z(8, 24)), (z(8), z(24)))
+
+
+@pytest.fixture(scope="module")
+def setup():
+    house = generate_house(2)
+    scene = house.to_arrays()
+    grid = geodesic.occupancy_grid(scene, GEO)
+    o = house.objects[0]
+    goal = geodesic.goal_mask_object(grid, jnp.asarray(o.center), jnp.asarray(o.half), 1.0, GEO)
+    field = geodesic.distance_field(grid, goal, GEO)
+    f = np.asarray(field)
+    centers = np.asarray(geodesic.cell_centers(grid.origin, GEO))
+    # open floor: free cells whose 11x11 neighbourhood is free (the Go2 is 0.7 m long, its knees
+    # reach 0.36 m behind the trunk, beyond the 0.3 m clearance of a single free cell)
+    free = np.asarray(grid.free)
+    clear = free.copy()
+    for di in range(-5, 6):
+        for dj in range(-5, 6):
+            clear &= np.roll(np.roll(free, di, 0), dj, 1)
+    near = centers[tuple(np.argwhere(clear & (f > 0.3) & (f < 0.8))[0])]  # within D_s of the goal set
+    far = centers[tuple(np.argwhere(clear & np.isfinite(f) & (f > 3.0))[0])]
+    fields = jnp.stack([field] * nav.MAX_SUBTASKS)
+    world = physics.make_world(PhysicsConfig())
+    envs = {lh: nav.NavEnv(world, standing_policy(), nav.NavConfig(long_horizon=lh, camera=CAM, max_control_steps=60))
+            for lh in (False, True)}
+    fns = {lh: (jax.jit(lambda sc, fi, n, st, e=e: nav.reset(e, sc, fi, n, st)),
+                jax.jit(lambda s, a, e=e: nav.step(e, s, a))) for lh, e in envs.items()}
+    return scene, fields, near, far, fns
+
+
+def start(xy):
+    return jnp.array([xy[0], xy[1], 0.0], jnp.float32)
+
+
+def test_arrival_ends_a_3_action_episode(setup):
+    scene, fields, near, far, fns = setup
+    reset, step = fns[False]
+    s = reset(scene, fields, 1, start(near))
+    assert float(s.distance) < 1.0 and not bool(s.done)
+    s = step(s, jnp.int32(FORWARD))
+    assert bool(s.done) and bool(s.success) and int(s.control_steps) == 20
+
+
+def test_budget_bookkeeping_and_frames(setup):
+    scene, fields, near, far, fns = setup
+    reset, step = fns[False]
+    s = reset(scene, fields, 1, start(far))
+    assert s.frame.rgb.shape == (16, 16, 3) and s.frame.depth.dtype == jnp.float32
+    for k in range(3):
+        s = step(s, jnp.int32(FORWARD))
+        assert int(s.actions) == min(k + 1, 3)
+    # max_control_steps=60: done after 3 actions, not a success, standing robot did not fall
+    assert bool(s.done) and not bool(s.success) and not bool(s.fell)
+    assert int(s.control_steps) == 60 and float(s.path_length) < 0.1
+    d0 = float(s.distance)
+    s2 = step(s, jnp.int32(FORWARD))  # a done env is frozen
+    assert int(s2.control_steps) == 60 and float(s2.distance) == d0 and int(s2.actions) == 3
+
+
+def test_stop_ends_subtasks_in_long_horizon_mode(setup):
+    scene, fields, near, far, fns = setup
+    reset, step = fns[True]
+    s = reset(scene, fields, 2, start(near))
+    s = step(s, jnp.int32(STOP))  # subtask 0 ends within D_s: success, robot does not move
+    assert int(s.subtask) == 1 and bool(s.subtask_success[0]) and not bool(s.done)
+    assert int(s.control_steps) == 0
+    s = step(s, jnp.int32(STOP))  # the last subtask ends: episode done, all succeeded
+    assert bool(s.done) and bool(s.success)
+    s = reset(scene, fields, 2, start(far))
+    s = step(s, jnp.int32(STOP))  # stopping far away fails the subtask
+    assert not bool(s.subtask_success[0]) and float(s.subtask_ne[0]) > 3.0
+
+
+def test_batched_step_equals_single(setup):
+    scene, fields, near, far, fns = setup
+    reset, step = fns[False]
+    starts = jnp.stack([start(near), start(far)])
+    b_reset = jax.vmap(lambda st: reset(scene, fields, 1, st))
+    sb = b_reset(starts)
+    sb = jax.vmap(lambda s: step(s, jnp.int32(FORWARD)))(sb)
+    for i, st in enumerate(starts):
+        s1 = step(reset(scene, fields, 1, st), jnp.int32(FORWARD))
+        assert bool(sb.done[i]) == bool(s1.done) and bool(sb.success[i]) == bool(s1.success)
+        np.testing.assert_allclose(np.asarray(sb.data.qpos[i]), np.asarray(s1.data.qpos), atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(sb.frame.semantic[i]), np.asarray(s1.frame.semantic))
