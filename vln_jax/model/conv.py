@@ -214,8 +214,8 @@ def max_pool(
     dims = (1,) * lead + (window, window, 1)
     strides = (1,) * lead + (stride, stride, 1)
     pads = ((0, 0),) * lead + ((padding, padding), (padding, padding), (0, 0))
-    init = jnp.array(-jnp.inf, x.dtype)
-    return lax.reduce_window(x, init, lax.max, dims, strides, pads)
+    # a Python -inf init lets JAX recognise the max monoid (differentiable reduce_window_max)
+    return lax.reduce_window(x, -jnp.inf, lax.max, dims, strides, pads)
 
 
 def global_avg_pool(x: jax.Array) -> jax.Array:
