@@ -13,14 +13,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import torch  # test extra: a missing reference fails, never skips
+import transformers  # test extra: a missing reference fails, never skips
 
 from vln_jax.config import ConfigError
 from vln_jax.model import bert, hf_import, nn
 from vln_jax.model.config import LanguageConfig, preset
 from vln_jax.model.tokenizer import Tokenizer
-
-torch = pytest.importorskip("torch")
-transformers = pytest.importorskip("transformers")
 
 TOL = 1e-4
 SMALL_HF = dict(

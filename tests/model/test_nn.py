@@ -8,10 +8,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import torch  # test extra: a missing reference fails, never skips
 
 from vln_jax.model import nn
 
-torch = pytest.importorskip("torch")
 F = torch.nn.functional
 
 TOL = 1e-5

@@ -111,7 +111,7 @@ def test_bad_vocab_is_named(tmp_path):
 
 
 def test_ids_match_transformers_on_trained_vocab(trained):
-    transformers = pytest.importorskip("transformers")
+    import transformers  # test extra: a missing reference fails, never skips
     path, tok = trained
     cls = transformers.BertTokenizerFast
     # transformers 5 takes `vocab=` and silently ignores the old `vocab_file=` keyword

@@ -72,7 +72,7 @@ def test_no_valid_steps_is_zero_without_nan():
 
 @pytest.mark.parametrize("weighted", [False, True])
 def test_matches_torch_cross_entropy_on_valid_entries(weighted):
-    torch = pytest.importorskip("torch")
+    import torch  # test extra: a missing reference fails, never skips
     rng = np.random.default_rng(0)
     B, T, A = 4, 7, 4
     logits = rng.normal(size=(B, T, A)).astype(np.float32) * 3

@@ -214,7 +214,7 @@ def test_matches_optax_20_steps():
 
 
 def test_matches_torch_adamw_with_cosine_annealing_and_clip():
-    torch = pytest.importorskip("torch")
+    import torch  # test extra: a missing reference fails, never skips
     cfg = OptimConfig(lr=1e-2, weight_decay=0.05, period=5)
     params, grads_seq = _random_problem(seed=1)
     mask = optim.decay_mask(params)
@@ -248,7 +248,7 @@ def test_matches_torch_adamw_with_cosine_annealing_and_clip():
 
 @pytest.mark.parametrize("base_lr,t_max,eta_min", [(1e-5, 100, 0.0), (0.3, 7, 0.05)])
 def test_cosine_periodic_matches_torch(base_lr, t_max, eta_min):
-    torch = pytest.importorskip("torch")
+    import torch  # test extra: a missing reference fails, never skips
     p = torch.nn.Parameter(torch.zeros(1))
     opt = torch.optim.SGD([p], lr=base_lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=t_max, eta_min=eta_min)
