@@ -1,0 +1,151 @@
+"""Go2-Matterport episodes -> padded, preprocessed arrays for teacher-forced navigator training.
+
+Per episode ``i`` of a :class:`EpisodeArrays`:
+
+- ``ids[i]`` [L] int32, ``lang_mask[i]`` [L] bool: the tokenised instruction (L = max_len).
+- ``rgb[i]`` [T_max, h, w, 3] float32: ``resnet.preprocess`` (ImageNet-normalised, resized).
+- ``depth[i]`` [T_max, h, w, 1] float32: ``depth_cnn.preprocess_depth`` with the vision
+  config's depth_mean / depth_std / depth_fill.
+- ``actions[i]`` [T_max] int32: "Move forward"=0, "Turn left"=1, "Turn right"=2; 0 at padding.
+- ``valid[i]`` [T_max] bool: True at the episode's real steps.
+
+Padded frames are zeros (the navigator is causal, the loss masks them). Episodes longer than
+``t_max`` keep their first ``t_max`` steps.
+
+:func:`split` is a deterministic 80/20 split by episode (a seeded permutation); :class:`Batcher`
+yields training batches of size B from a seeded permutation per epoch (the last incomplete
+batch of an epoch is dropped) and is resumable from ``(epoch, position)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import jax
+import numpy as np
+
+from vln_jax.data.go2_matterport import ACTION_STRINGS, Go2Episode
+from vln_jax.model import depth_cnn, resnet
+from vln_jax.model.tokenizer import Tokenizer
+from vln_jax.model.vision_config import VisionConfig
+
+ACTION_IDS: dict[str, int] = {a: i for i, a in enumerate(ACTION_STRINGS)}  # forward 0, left 1, right 2
+
+
+@dataclass(frozen=True)
+class EpisodeArrays:
+    ids: np.ndarray  # [N, L] int32
+    lang_mask: np.ndarray  # [N, L] bool
+    rgb: np.ndarray  # [N, T, h, w, 3] float32
+    depth: np.ndarray  # [N, T, h, w, 1] float32
+    actions: np.ndarray  # [N, T] int32
+    valid: np.ndarray  # [N, T] bool
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    def take(self, idx: Sequence[int] | np.ndarray) -> EpisodeArrays:
+        idx = np.asarray(idx, dtype=np.int64)
+        return EpisodeArrays(*(getattr(self, f)[idx] for f in _FIELDS))
+
+    def batch(self, idx: Sequence[int] | np.ndarray) -> dict[str, np.ndarray]:
+        return {f: getattr(self, f)[np.asarray(idx, dtype=np.int64)] for f in _FIELDS}
+
+
+_FIELDS = ("ids", "lang_mask", "rgb", "depth", "actions", "valid")
+
+
+def _frames_fn(vc: VisionConfig):
+    rgb_hw = (vc.image_height, vc.image_width)
+    d_hw = (vc.depth_height, vc.depth_width)
+
+    @jax.jit
+    def f(rgbs, depths):  # [T, H, W, 3] uint8, [T, H, W] float32
+        r = jax.vmap(lambda x: resnet.preprocess(x, vc.rgb_mean, vc.rgb_std, rgb_hw))(rgbs)
+        d = jax.vmap(lambda x: depth_cnn.preprocess_depth(
+            x, vc.depth_mean, vc.depth_std, vc.depth_fill, d_hw))(depths)
+        return r, d
+
+    return f
+
+
+def encode_episodes(
+    episodes: Sequence[Go2Episode],
+    tokenizer: Tokenizer,
+    vision: VisionConfig,
+    max_len: int,
+    t_max: int | None = None,
+) -> EpisodeArrays:
+    """Tokenise, preprocess and pad ``episodes`` to ``t_max`` steps (default: the longest)."""
+    if not episodes:
+        raise ValueError("encode_episodes: no episodes")
+    t_max = max(len(e.actions) for e in episodes) if t_max is None else int(t_max)
+    n = len(episodes)
+    h, w, dh, dw = vision.image_height, vision.image_width, vision.depth_height, vision.depth_width
+    ids = np.zeros((n, max_len), np.int32)
+    lmask = np.zeros((n, max_len), bool)
+    rgb = np.zeros((n, t_max, h, w, 3), np.float32)
+    depth = np.zeros((n, t_max, dh, dw, 1), np.float32)
+    actions = np.zeros((n, t_max), np.int32)
+    valid = np.zeros((n, t_max), bool)
+    frames = _frames_fn(vision)
+    for i, ep in enumerate(episodes):
+        enc = tokenizer.encode(ep.instruction, max_len=max_len)
+        ids[i], lmask[i] = enc.ids, enc.mask
+        t = min(len(ep.actions), t_max)
+        r, d = frames(np.asarray(ep.rgbs[:t]), np.asarray(ep.depths[:t], np.float32))
+        rgb[i, :t], depth[i, :t] = np.asarray(r), np.asarray(d)
+        actions[i, :t] = [ACTION_IDS[a] for a in ep.actions[:t]]
+        valid[i, :t] = True
+    return EpisodeArrays(ids, lmask, rgb, depth, actions, valid)
+
+
+def split(n: int, seed: int = 0, val_fraction: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic split of episode indices ``0..n-1`` -> (train, val), each sorted.
+
+    ``round(val_fraction * n)`` episodes (at least 1 when n >= 2) go to validation."""
+    if n < 2:
+        raise ValueError(f"split: need at least 2 episodes, got {n}")
+    n_val = min(n - 1, max(1, int(round(val_fraction * n))))
+    perm = np.random.default_rng(seed).permutation(n)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+class Batcher:
+    """Training batches of ``batch_size`` indices into ``0..n-1``.
+
+    Epoch ``e`` uses ``np.random.default_rng([seed, e]).permutation(n)``; ``position`` is the
+    offset of the next batch in that permutation. ``state()`` / ``Batcher(..., epoch, position)``
+    resume exactly."""
+
+    def __init__(self, n: int, batch_size: int, seed: int, epoch: int = 0, position: int = 0):
+        if not 1 <= batch_size <= n:
+            raise ValueError(f"batch_size={batch_size}: must be in [1, {n}] (training episodes)")
+        self.n, self.batch_size, self.seed = n, batch_size, seed
+        self.epoch, self.position = int(epoch), int(position)
+
+    def _perm(self, epoch: int) -> np.ndarray:
+        return np.random.default_rng([self.seed, epoch]).permutation(self.n)
+
+    def state(self) -> dict[str, int]:
+        return {"epoch": self.epoch, "position": self.position}
+
+    def next(self) -> np.ndarray:
+        if self.position + self.batch_size > self.n:  # drop the incomplete tail
+            self.epoch, self.position = self.epoch + 1, 0
+        idx = self._perm(self.epoch)[self.position:self.position + self.batch_size]
+        self.position += self.batch_size
+        return idx
+
+
+def eval_batches(n: int, batch_size: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Fixed-order batches over ``0..n-1`` of exactly ``batch_size`` (the last padded by
+    repeating index 0) -> list of (indices [B], real [B] bool)."""
+    out = []
+    for s in range(0, n, batch_size):
+        idx = np.arange(s, min(s + batch_size, n))
+        real = np.ones(batch_size, bool)
+        real[len(idx):] = False
+        out.append((np.concatenate([idx, np.zeros(batch_size - len(idx), np.int64)]), real))
+    return out
