@@ -122,3 +122,12 @@ def test_ids_match_transformers_on_trained_vocab(trained):
     ours = tok.encode_batch(texts)
     np.testing.assert_array_equal(ours.ids, np.asarray(ref["input_ids"]))
     np.testing.assert_array_equal(ours.mask, np.asarray(ref["attention_mask"]).astype(bool))
+
+
+def test_train_vocab_is_deterministic(tmp_path):
+    """The same corpus gives the same vocab file (ids) every time."""
+    from vln_jax.model.tokenizer import train_vocab
+
+    texts = [f"walk past the {w} and turn left at the {v}" for w in ("sofa", "bed", "desk") for v in ("door", "lamp")]
+    outs = {open(train_vocab(texts, 200, tmp_path / f"v{i}.txt")).read() for i in range(4)}
+    assert len(outs) == 1

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 
 import jax
 import numpy as np
@@ -54,6 +55,16 @@ KW = dict(batch_size=2, val_every=100, ckpt_every=2, seed=0, progress=False, opt
 
 def test_resume_matches_uninterrupted(dataset, tmp_path):
     full_dir, part_dir = str(tmp_path / "full"), str(tmp_path / "part")
+    # one vocab for both runs: the tokenizers trainer may order equal-frequency pieces
+    # differently from run to run (a resumed run reuses its own out_dir/vocab.txt)
+    from vln_jax.data.go2_matterport import read_dataset
+    from vln_jax.model.tokenizer import train_vocab
+
+    eps, _ = read_dataset(dataset)
+    vocab = train_vocab([e.instruction for e in eps], CFG.language.vocab_size, str(tmp_path / "vocab.txt"))
+    for d in (full_dir, part_dir):
+        os.makedirs(d)
+        shutil.copy(vocab, os.path.join(d, "vocab.txt"))
     full = train(CFG, dataset, full_dir, iterations=4, **KW)
     train(CFG, dataset, part_dir, iterations=2, **KW)  # "killed" after iteration 2's checkpoint
     resumed = train(CFG, dataset, part_dir, iterations=4, **KW)

@@ -1,8 +1,11 @@
 """WordPiece tokenizer for instructions (through the ``tokenizers`` library).
 
-- :func:`train_vocab` trains a BERT-style vocab (lowercase, accents stripped, special tokens
-  ``[PAD]=0, [UNK]=1, [CLS]=2, [SEP]=3, [MASK]=4``) and writes it as ``vocab.txt`` (one token a
-  line, the line number is the id), atomically.
+- :func:`train_vocab` builds a BERT-style vocab from the corpus, deterministically (special
+  tokens ``[PAD]=0, [UNK]=1, [CLS]=2, [SEP]=3, [MASK]=4``, every character and ``##`` character,
+  then whole words by frequency, with the same BERT normaliser and pre-tokeniser that encoding
+  uses; the ``tokenizers`` trainer was dropped because it gave a different vocab for the same
+  corpus from run to run) and writes it as ``vocab.txt`` (one token a line, the line number is
+  the id), atomically.
 - :meth:`Tokenizer.from_vocab` loads any BERT ``vocab.txt`` (bert-base-uncased, MiniLM, ours);
   ids follow ``transformers.BertTokenizerFast`` on the same file.
 - :meth:`Tokenizer.encode` -> ``[CLS] w1 ... wn [SEP] [PAD] ...`` padded to exactly
@@ -60,25 +63,30 @@ def train_vocab(
     texts = [t for t in texts if isinstance(t, str) and t.strip()]
     if not texts:
         raise ValueError("train_vocab: texts holds no non-empty instruction")
-    tok = BertWordPieceTokenizer(lowercase=lowercase)
-    tok.train_from_iterator(
-        texts,
-        vocab_size=vocab_size,
-        min_frequency=min_frequency,
-        special_tokens=list(SPECIAL_TOKENS),
-        show_progress=False,
-    )
-    vocab = tok.get_vocab()  # token -> id
-    by_id = sorted(vocab.items(), key=lambda kv: kv[1])
-    if [i for _, i in by_id] != list(range(len(by_id))):
-        raise RuntimeError("train_vocab: trained ids are not contiguous")  # tokenizers bug guard
-    for want_id, name in enumerate(SPECIAL_TOKENS):
-        if vocab.get(name) != want_id:
-            raise RuntimeError(f"train_vocab: {name} got id {vocab.get(name)}, expected {want_id}")
+    # Deterministic WordPiece vocab: the tokenizers trainer breaks ties between equally
+    # frequent merges differently from run to run (a different vocab for the same corpus), so the
+    # vocab is built here from the same normaliser / pre-tokeniser that encoding uses: every
+    # character (word-initial and "##" continuation) and then whole words by frequency (ties
+    # alphabetical); unseen words fall back to word pieces / characters when encoding.
+    from tokenizers.normalizers import BertNormalizer
+    from tokenizers.pre_tokenizers import BertPreTokenizer
+
+    norm = BertNormalizer(clean_text=True, handle_chinese_chars=True, strip_accents=None, lowercase=lowercase)
+    pre = BertPreTokenizer()
+    counts: dict[str, int] = {}
+    for t in texts:
+        for w, _ in pre.pre_tokenize_str(norm.normalize_str(t)):
+            counts[w] = counts.get(w, 0) + 1
+    chars = sorted({c for w in counts for c in w})
+    base = list(SPECIAL_TOKENS) + chars + [f"##{c}" for c in chars]
+    if len(base) > vocab_size:
+        raise ValueError(f"vocab_size={vocab_size}: the corpus needs {len(base)} entries for its characters alone")
+    words = sorted((w for w, n in counts.items() if n >= min_frequency and w not in base), key=lambda w: (-counts[w], w))
+    tokens = base + words[: vocab_size - len(base)]
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text("".join(f"{t}\n" for t, _ in by_id), encoding="utf-8")
+    tmp.write_text("".join(f"{t}\n" for t in tokens), encoding="utf-8")
     os.replace(tmp, out)
     return out
 
