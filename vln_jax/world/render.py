@@ -315,12 +315,9 @@ def _frac(x):
     return x - jnp.floor(x)
 
 
-def pattern_factor(pattern: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
-    """Brightness factor of surface pattern ``pattern`` (PATTERN_*) at in-plane coords (a, b) metres.
-
-    ``a`` is the horizontal coordinate along the surface, ``b`` the other one (vertical on walls,
-    world y on floors). pattern, a, b: [] -> [] float32.
-    """
+def pattern_terms(a: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Brightness factors (checker, planks, stripes, grid) at surface coordinates a, b (any
+    shape, elementwise). Shared by :func:`pattern_factor` and the Pallas kernel."""
     # checker: 0.5 m square tiles
     ia = jnp.floor(a / 0.5).astype(jnp.int32)
     ib = jnp.floor(b / 0.5).astype(jnp.int32)
@@ -337,6 +334,16 @@ def pattern_factor(pattern: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
     stripes = jnp.where(_frac(a / 0.2) < 0.5, 1.0, 0.86)
     # grid: thin grout lines every 0.3 m
     grid = jnp.where((_frac(a / 0.3) < 0.04) | (_frac(b / 0.3) < 0.04), 0.7, 1.0)
+    return checker, planks, stripes, grid
+
+
+def pattern_factor(pattern: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
+    """Brightness factor of surface pattern ``pattern`` (PATTERN_*) at in-plane coords (a, b) metres.
+
+    ``a`` is the horizontal coordinate along the surface, ``b`` the other one (vertical on walls,
+    world y on floors). pattern, a, b: [] -> [] float32.
+    """
+    checker, planks, stripes, grid = pattern_terms(a, b)
     factors = jnp.stack([jnp.float32(1.0), checker, planks, stripes, grid])  # [N_PATTERNS]
     return jnp.sum(jnp.where(jnp.arange(sa.N_PATTERNS) == pattern, factors, 0.0))
 

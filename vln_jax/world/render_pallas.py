@@ -181,24 +181,9 @@ def _tile_lists(scenes, cam_pos, cam_quat, cfg, tiling) -> jax.Array:
 # ---------------------------------------------------------------------------------------------
 
 
-def _frac(x):
-    return x - jnp.floor(x)
-
-
 def _pattern(pat, a, b):
     """render.pattern_factor on [P] vectors (same ops, same order; the factor is selected)."""
-    ia = jnp.floor(a / 0.5).astype(jnp.int32)
-    ib = jnp.floor(b / 0.5).astype(jnp.int32)
-    checker = jnp.where(((ia + ib) & 1) == 0, 1.0, 0.82)
-    row = jnp.floor(b / 0.18)
-    s = a / 1.2 + 0.37 * row
-    col = jnp.floor(s)
-    h = (row.astype(jnp.int32) * 73856093) ^ (col.astype(jnp.int32) * 19349663)
-    tone = 0.88 + 0.12 * ((h >> 7) & 255).astype(jnp.float32) / 255.0
-    seam = (_frac(b / 0.18) < 0.06) | (_frac(s) < 0.012)
-    planks = jnp.where(seam, 0.62, tone)
-    stripes = jnp.where(_frac(a / 0.2) < 0.5, 1.0, 0.86)
-    grid = jnp.where((_frac(a / 0.3) < 0.04) | (_frac(b / 0.3) < 0.04), 0.7, 1.0)
+    checker, planks, stripes, grid = R.pattern_terms(a, b)
     out = jnp.where(pat == sa.PATTERN_CHECKER, checker, 1.0)
     out = jnp.where(pat == sa.PATTERN_PLANKS, planks, out)
     out = jnp.where(pat == sa.PATTERN_STRIPES, stripes, out)
