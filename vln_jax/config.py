@@ -202,10 +202,15 @@ PRESETS: dict[str, WorldConfig] = {
 }
 
 
+def pick_preset(presets: dict[str, Any], name: str, what: str = "preset") -> Any:
+    """``presets[name]``, or a ConfigError naming ``what`` and the accepted names."""
+    if name not in presets:
+        raise ConfigError(f"{what}={name!r}: must be one of {sorted(presets)}")
+    return presets[name]
+
+
 def preset(name: str) -> WorldConfig:
-    if name not in PRESETS:
-        raise ConfigError(f"preset={name!r}: must be one of {sorted(PRESETS)}")
-    return PRESETS[name]
+    return pick_preset(PRESETS, name)
 
 
 # ---------------------------------------------------------------------------------------------

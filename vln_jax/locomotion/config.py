@@ -19,6 +19,7 @@ from vln_jax.config import (  # noqa: F401  (re-exported helpers)
     _check_float,
     _check_int,
     apply_overrides,
+    pick_preset,
     save_json,
     to_dict,
 )
@@ -292,9 +293,7 @@ PRESETS: dict[str, LocomotionTrainConfig] = {
 
 
 def preset(name: str) -> LocomotionTrainConfig:
-    if name not in PRESETS:
-        raise ConfigError(f"preset={name!r}: must be one of {sorted(PRESETS)}")
-    return PRESETS[name]
+    return pick_preset(PRESETS, name)
 
 
 def replace(cfg, **kw):  # noqa: ANN001, ANN201

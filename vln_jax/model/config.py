@@ -17,7 +17,7 @@ import dataclasses
 import typing
 from dataclasses import dataclass
 
-from vln_jax.config import ConfigError, _check_float, _check_int  # noqa: F401  (re-export)
+from vln_jax.config import ConfigError, _check_float, _check_int, pick_preset  # noqa: F401  (re-export)
 
 
 @dataclass(frozen=True)
@@ -77,9 +77,7 @@ PRESETS: dict[str, LanguageConfig] = {
 
 
 def preset(name: str) -> LanguageConfig:
-    if name not in PRESETS:
-        raise ConfigError(f"language preset={name!r}: must be one of {sorted(PRESETS)}")
-    return PRESETS[name]
+    return pick_preset(PRESETS, name, "language preset")
 
 
 def replace(cfg: LanguageConfig, **kw: typing.Any) -> LanguageConfig:

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from vln_jax.config import ConfigError, _check_float, _check_int
+from vln_jax.config import _check_float, _check_int, pick_preset
 from vln_jax.model import bert, depth_cnn, lxrt, nn, resnet
 from vln_jax.model.config import LanguageConfig
 from vln_jax.model.config import preset as language_preset
@@ -49,9 +49,7 @@ PRESETS = {
 
 
 def preset(name: str) -> NavigatorConfig:
-    if name not in PRESETS:
-        raise ConfigError(f"navigator preset={name!r}: must be one of {sorted(PRESETS)}")
-    return PRESETS[name]
+    return pick_preset(PRESETS, name, "navigator preset")
 
 
 class Outputs(NamedTuple):

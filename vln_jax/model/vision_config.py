@@ -23,7 +23,7 @@ import typing
 from dataclasses import dataclass
 from typing import Any
 
-from vln_jax.config import ConfigError, _check_float, _check_int, _prefix
+from vln_jax.config import ConfigError, _check_float, _check_int, _prefix, pick_preset
 
 IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
 IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
@@ -139,6 +139,4 @@ VISION_PRESETS: dict[str, VisionConfig] = {
 
 
 def vision_preset(name: str) -> VisionConfig:
-    if name not in VISION_PRESETS:
-        raise ConfigError(f"vision preset={name!r}: must be one of {sorted(VISION_PRESETS)}")
-    return VISION_PRESETS[name]
+    return pick_preset(VISION_PRESETS, name, "vision preset")
