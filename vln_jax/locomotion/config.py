@@ -47,7 +47,9 @@ class RewardConfig:
 
     SECTION: typing.ClassVar[str] = "env.reward"
     tracking_lin_vel: float = 1.0  # exp(-|cmd_xy - v_xy|^2 / sigma), body frame
-    tracking_ang_vel: float = 0.5  # exp(-(cmd_yaw - w_z)^2 / sigma)
+    # exp(-(cmd_yaw - w_z)^2 / sigma). Playground uses 0.5; with 0.5 a 30M-step policy turned
+    # at 1.0 rad/s but stood still on the navigator's in-place (0, 0, 0.5) (0.08 rad/s)
+    tracking_ang_vel: float = 1.0
     lin_vel_z: float = -0.5  # v_z^2 (body frame)
     ang_vel_xy: float = -0.05  # |w_xy|^2 (roll / pitch rates)
     orientation: float = -5.0  # |gravity_body_xy|^2
