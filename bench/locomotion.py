@@ -9,7 +9,10 @@ under three conditions: ``flat`` (empty floor, nominal model), ``furnished`` (th
 envs at the pre-sampled free-floor starts, nominal model) and ``randomized`` (flat floor, the
 env's domain randomisation: friction, link / trunk masses, motor strength, initial joint noise).
 Observation noise and pushes are off. Reported per row (after a ``--warmup`` s start-up that
-only counts towards falls; envs that fell are dropped from the velocity statistics):
+only counts towards falls; envs that fell are dropped from the velocity statistics, and so are
+the steps on which a robot touches house geometry: a robot walking into a wall cannot track
+0.6 m/s, and the furnished condition tests that the gait stays upright and tracks the command
+in the free space between walls; ``blocked_frac`` reports the share left out):
   tracking_err   moving commands: |mean tracked velocity - cmd| / |cmd| (forward: body vx;
                  turns: body yaw rate), for switching averaged over the three commands by the
                  steps each was in force (the response lag after every switch counts)
@@ -167,6 +170,7 @@ class Stats(NamedTuple):
     speed: jax.Array  # [4] sum of |body v_xy|, m/s
     wz_abs: jax.Array  # [4] sum of |yaw rate|, rad/s
     step_err: jax.Array  # [4] sum of |tracked - cmd| / |cmd| (0 for stand)
+    blocked: jax.Array  # [4] env-steps left out because the robot touched house geometry
 
 
 class Carry(NamedTuple):
@@ -192,7 +196,7 @@ class EnvBatch(NamedTuple):
 
 def _zero_stats() -> Stats:
     z = jnp.zeros(N_CMD, jnp.float32)
-    return Stats(z, z, z, z, z, z, z)
+    return Stats(z, z, z, z, z, z, z, z)
 
 
 def make_reset(env: E.JoystickEnv):
@@ -239,6 +243,13 @@ def make_rollout(env: E.JoystickEnv, warmup_steps: int = 0):
     hi = jnp.asarray(world.mj_model.actuator_ctrlrange[:, 1], jnp.float32)
     cos_tilt = float(np.cos(np.deg2rad(cfg.max_tilt_deg)))
     scale = float(cfg.action_scale)
+    proxy_ids = jnp.asarray(world.proxy_ids, jnp.int32)  # [K]
+
+    def touches_house(data) -> jax.Array:
+        """[] bool: some robot geom penetrates a house proxy (wall / furniture)."""
+        geom = data.contact.geom  # [C, 2]
+        proxy = jnp.any(geom[:, :, None] == proxy_ids, axis=(1, 2))  # [C]
+        return jnp.any(proxy & (data.contact.dist < 0.0))
 
     def one_env(params, data, last_act, cmd, dom, boxes, use_policy):
         if use_policy:
@@ -266,7 +277,9 @@ def make_rollout(env: E.JoystickEnv, warmup_steps: int = 0):
             fell_now = (data.qpos[:, 2] < cfg.min_height) | (-gravity[:, 2] < cos_tilt) | ~finite
             fell = c.fell | fell_now
             fell_env = c.fell_env | jax.vmap(env._fell)(data)
-            ok = ~fell & (c.t >= warmup_steps)  # [B]
+            blocked = jax.vmap(touches_house)(data)  # [B] pressed against a wall / furniture
+            counted = ~fell & (c.t >= warmup_steps)  # [B]
+            ok = counted & ~blocked  # velocity statistics only in free space
             vx, vy, wz = linvel[:, 0], linvel[:, 1], gyro[:, 2]
             tracked = jnp.where(idx == 0, vx, wz)
             target = jnp.where(idx == 0, cmd[:, 0], cmd[:, 2])
@@ -277,6 +290,8 @@ def make_rollout(env: E.JoystickEnv, warmup_steps: int = 0):
             vals = jnp.where(ok[:, None], vals, 0.0)  # (a fallen env may hold NaNs)
             onehot = jax.nn.one_hot(idx, N_CMD, dtype=jnp.float32)  # [B, 4]
             sums = jnp.einsum("bk,bv->vk", onehot, vals)  # [7, 4]
+            n_blocked = jnp.einsum("bk,b->k", onehot, (counted & blocked).astype(jnp.float32))
+            sums = jnp.concatenate([sums, n_blocked[None]], 0)  # [8, 4]
             stats = Stats(*(s + d for s, d in zip(c.stats, sums)))
             return Carry(data, act, idx, fell, fell_env, c.t + 1, key, stats), None
 
@@ -308,6 +323,9 @@ def summarize(
         "drift_m_s": float(s.vy_abs.sum() / tot),
         "falls": float(np.mean(fell)),
         "falls_env": float(np.mean(fell_env)),
+        # share of post-warm-up alive env-steps left out of the velocity statistics because the
+        # robot touched house geometry (0 on the flat floor)
+        "blocked_frac": float(s.blocked.sum() / max(n.sum() + s.blocked.sum(), 1.0)),
     }
     per = {}
     for k, name in enumerate(MODES[:N_CMD]):
