@@ -652,6 +652,7 @@ def main(argv: list[str] | None = None) -> None:
                 "stand_yaw_rad_s",
                 "falls",
                 "falls_env",
+                "blocked_frac",
                 "pass",
                 "env_steps_per_s",
             ],
