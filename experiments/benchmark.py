@@ -1,11 +1,11 @@
-"""Benchmarks (GPU). ``python -m experiments.benchmark world|locomotion|navigator|dataset|eval [flags]``;
+"""Benchmarks (GPU). ``python -m experiments.benchmark world|locomotion|navigator|dataset|eval|scaling [flags]``;
 JSON under bench/results/."""
 
 from __future__ import annotations
 
 import sys
 
-SUITES = ("world", "locomotion", "navigator", "dataset", "eval")
+SUITES = ("world", "locomotion", "navigator", "dataset", "eval", "scaling")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -34,6 +34,10 @@ def main(argv: list[str] | None = None) -> None:
         from bench import eval as eval_bench
 
         eval_bench.main(argv[1:])
+    elif argv[0] == "scaling":
+        from bench import scaling
+
+        scaling.main(argv[1:])
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
     python -m experiments.generate_dataset --episodes N --out DIR [--task r2r|long_horizon]
         [--batch B] [--chunk Q] [--houses H] [--seed S] [--policy PATH] [--store-images]
         [--export go2_matterport|vlnce ...] [--preset paper|small] [--vocab vocab.txt]
-        [--max-shards K] [--no-progress] [--deterministic-gpu] [config overrides]
+        [--max-shards K] [--no-progress] [--deterministic-gpu] [--devices N|all] [config overrides]
 
 Config overrides are DatasetConfig fields, e.g. ``--task.min_distance 5``,
 ``--nav.camera.width 64``, ``scene.max_rooms=5``, ``--expert.spacing 0.4``.
@@ -11,6 +11,8 @@ The same seed and config give the same dataset (manifest ``dataset_hash``); reru
 same --out resumes a killed run; an --out holding a different dataset is refused.
 Writes DIR/manifest.json, config.json, vocab.txt, shard_*.npz, stats.json, stats.png and the
 exports (DIR/go2_matterport/, DIR/vlnce/episodes.json.gz).
+``--devices N|all``: one chunk per local device at a time (``vln_jax.data.multi_device``;
+--batch and --chunk stay per device, the dataset is the same as with one device).
 """
 
 from __future__ import annotations
@@ -76,6 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--deterministic-gpu", action="store_true",
                     help="XLA deterministic GPU ops (scatter-adds in MJX are otherwise order-dependent)")
+    ap.add_argument("--devices", default=None,
+                    help="generate over N local devices (or 'all'), one chunk per device at a time; "
+                         "--batch/--chunk are per device (default: one device)")
     args, rest = ap.parse_known_args(argv)
     if args.deterministic_gpu:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_gpu_deterministic_ops=true").strip()
@@ -101,8 +106,19 @@ def main(argv: list[str] | None = None) -> int:
         if scale is not None:
             cfg = dataclasses.replace(cfg, nav=dataclasses.replace(cfg.nav, action_scale=float(scale)))
         G.check_out_dir(args.out, cfg)  # a different dataset is refused before any house is built
-        m = G.generate(cfg, args.out, policy, max_shards=args.max_shards, progress=not args.no_progress,
-                       vocab=args.vocab)
+        if args.devices is None:
+            m = G.generate(cfg, args.out, policy, max_shards=args.max_shards, progress=not args.no_progress,
+                           vocab=args.vocab)
+        else:
+            from vln_jax.data import multi_device as MD
+
+            try:
+                MD.local_mesh(args.devices)
+            except ValueError as e:
+                raise ConfigError(f"--devices {args.devices}: {e}") from None
+            m = MD.generate_parallel(cfg, args.out, policy, devices=args.devices, max_shards=args.max_shards,
+                                     progress=not args.no_progress, vocab=args.vocab)
+            args.out = MD.process_out(args.out)  # multi-process: this process's own folder
     except (ConfigError, S.DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
