@@ -61,6 +61,9 @@ def _room(extra_box_y: float) -> object:
     )
 
 
+PUSH_STEPS = 100  # 2 s of control steps
+
+
 @pytest.fixture(scope="module")
 def world():
     return physics.make_world(PhysicsConfig(n_proxies=4))
@@ -95,10 +98,13 @@ def rollout(world):
     return jax.jit(run, static_argnums=3)
 
 
+_RESETS = {}  # one jitted reset per world (both batched tests reuse its compile)
+
+
 def _reset(world, xy, yaw):
-    return jax.jit(jax.vmap(lambda p, y: physics.reset_data(world, p, y)))(
-        jnp.asarray(xy, jnp.float32), jnp.asarray(yaw, jnp.float32)
-    )
+    if id(world) not in _RESETS:
+        _RESETS[id(world)] = (world, jax.jit(jax.vmap(lambda p, y: physics.reset_data(world, p, y))))
+    return _RESETS[id(world)][1](jnp.asarray(xy, jnp.float32), jnp.asarray(yaw, jnp.float32))
 
 
 def test_nearest_boxes_match_brute_force():
@@ -130,7 +136,9 @@ def test_go2_stands_in_two_different_houses_batched(world, rollout):
     scenes = stack([_room(-1.5), _room(1.5)])
     boxes = jax.vmap(physics.collision_boxes)(scenes)
     data = _reset(world, [[0.0, 0.0], [0.5, -0.5]], [0.0, 1.0])
-    data, (traj, _) = rollout(data, boxes, jnp.zeros((2, 3)), 50)  # 1 s
+    # the push test's scan length (n is static: one compile for both tests); checked: the first 1 s
+    _, (traj, _) = rollout(data, boxes, jnp.zeros((2, 3)), PUSH_STEPS)
+    traj = traj[:50]  # 1 s
     z = np.asarray(traj[:, :, 2])
     assert np.all(np.abs(z - robot.STANDING_HEIGHT) < 0.02), (
         f"trunk height left the stance: {z.min()}..{z.max()}"
@@ -146,7 +154,7 @@ def test_go2_cannot_be_pushed_through_a_wall(world, rollout):
     boxes = jax.vmap(physics.collision_boxes)(scenes)
     data = _reset(world, [[WALL_FACE - 0.8, 0.0], [WALL_FACE - 0.8, 0.0]], [0.0, 0.0])
     push = jnp.array([[120.0, 0.0, 0.0], [120.0, 0.0, 0.0]])  # ~0.8 g on a 15 kg robot, 2 s
-    _, (traj, spheres) = rollout(data, boxes, push, 100)
+    _, (traj, spheres) = rollout(data, boxes, push, PUSH_STEPS)
     _, radius = _sphere_ids(world)
     front = np.asarray(spheres[..., 0]) + radius  # [n, B, S] leading edge of every robot sphere
     # soft contacts allow a little penetration (MuJoCo's default solref gives ~mm at this load)
