@@ -6,44 +6,27 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tests.nav.test_env import standing_policy
-from vln_jax.config import CameraConfig, GeodesicConfig, PhysicsConfig
+from tests import helpers
+from tests.helpers import GEO, standing_policy
+from vln_jax.config import CameraConfig, PhysicsConfig
 from vln_jax.eval import closed_loop as cl
 from vln_jax.model import navigator
 from vln_jax.nav import env as nav
 from vln_jax.nav import expert
 from vln_jax.world import camera, geodesic, physics, render
-from vln_jax.world.scene import generate_house
-from vln_jax.world.scene_arrays import stack
 
-GEO = GeodesicConfig()
 CAM = CameraConfig(width=16, height=16)
 T = 3  # decisions per test rollout
 
 
 @pytest.fixture(scope="module")
 def setup():
-    house = generate_house(2)
-    scene = house.to_arrays()
-    grid = geodesic.occupancy_grid(scene, GEO)
-    o = house.objects[0]
-    goal = geodesic.goal_mask_object(grid, jnp.asarray(o.center), jnp.asarray(o.half), 1.0, GEO)
-    field = geodesic.distance_field(grid, goal, GEO)
-    f = np.asarray(field)
-    centers = np.asarray(geodesic.cell_centers(grid.origin, GEO))
-    clear = geodesic.open_floor(grid.free)  # [G, G] free cells with a free 11x11 neighbourhood
-    far = np.argwhere(clear & np.isfinite(f) & (f > 3.0))
-    starts = np.stack([np.r_[centers[tuple(far[i])], 0.3 * i] for i in (0, len(far) // 2)]).astype(np.float32)
+    g = helpers.goal_house(2)  # house 2, goal field to its first object (tests/helpers.py)
+    starts = helpers.far_starts(g, yaw=lambda i: 0.3 * i)
     ncfg = navigator.preset("small")
     ids = np.zeros((2, ncfg.language.max_len), np.int32)
     ids[:, :5] = [2, 10, 11, 12, 3]
-    mask = ids > 0
-    ids[:, 0] = 2
-    eps = cl.EpisodeInputs(
-        scene=stack([scene, scene]), free=jnp.stack([grid.free] * 2),
-        fields=jnp.stack([jnp.stack([field] * nav.MAX_SUBTASKS)] * 2),
-        n_subtasks=jnp.ones(2, jnp.int32), start=jnp.asarray(starts), ids=jnp.asarray(ids),
-        lang_mask=jnp.asarray(mask))
+    eps = helpers.two_episodes(g, starts, ids)
     world = physics.make_world(PhysicsConfig())
     env = nav.NavEnv(world, standing_policy(), nav.NavConfig(camera=CAM, max_control_steps=20 * T))
     return env, eps, ncfg
@@ -95,14 +78,19 @@ def test_navigator_stepwise_equals_teacher_forced_apply(setup):
     # the frame seen before decision t: the start pose, then the pose after each earlier action
     pos = np.concatenate([np.asarray(s0.data.qpos[i, :3])[None], np.asarray(recs.pos[i, :-1])])
     quat = np.concatenate([np.asarray(s0.data.qpos[i, 3:7])[None], np.asarray(recs.quat[i, :-1])])
+
+    @jax.jit  # one compile for the T frames (eager op-by-op rendering took 3x longer on CPU)
+    def frame(p, q):
+        cp, cq = camera.camera_pose(p, q, CAM.mount)
+        return cl.navigator_frame_inputs(render.render(scene, cp, cq, CAM), ncfg)
+
     rgb, depth = [], []
     for p, q in zip(pos, quat):
-        cp, cq = camera.camera_pose(jnp.asarray(p), jnp.asarray(q), CAM.mount)
-        r, d = cl.navigator_frame_inputs(render.render(scene, cp, cq, CAM), ncfg)
+        r, d = frame(jnp.asarray(p), jnp.asarray(q))
         rgb.append(r[0])
         depth.append(d[0])
-    out = navigator.apply(params, eps.ids[i], eps.lang_mask[i], jnp.stack(rgb), jnp.stack(depth), ncfg,
-                          return_attention=True)
+    apply = jax.jit(lambda *a: navigator.apply(*a, ncfg, return_attention=True))
+    out = apply(params, eps.ids[i], eps.lang_mask[i], jnp.stack(rgb), jnp.stack(depth))
     want = np.asarray(jax.nn.softmax(out.logits))  # [T, 3] navigator order
     got = np.asarray(recs.probs[i])[:, list(cl.NAVIGATOR_TO_ENV[:3])]
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)

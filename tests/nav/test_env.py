@@ -9,37 +9,23 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vln_jax.config import CameraConfig, GeodesicConfig, PhysicsConfig
-from vln_jax.locomotion.policy import PolicyParams
+from tests import helpers
+from tests.helpers import standing_policy
+from vln_jax.config import CameraConfig, PhysicsConfig
 from vln_jax.nav import env as nav
 from vln_jax.nav.expert import FORWARD, STOP
-from vln_jax.world import geodesic, physics
-from vln_jax.world.scene import generate_house
+from vln_jax.world import physics
 
-GEO = GeodesicConfig()
 CAM = CameraConfig(width=16, height=16)
-
-
-def standing_policy():
-    z = lambda *s: jnp.zeros(s, jnp.float32)
-    return PolicyParams(z(45), jnp.ones(45, jnp.float32), (z(45, 8), z(8, 24)), (z(8), z(24)))
 
 
 @pytest.fixture(scope="module")
 def setup():
-    house = generate_house(2)
-    scene = house.to_arrays()
-    grid = geodesic.occupancy_grid(scene, GEO)
-    o = house.objects[0]
-    goal = geodesic.goal_mask_object(grid, jnp.asarray(o.center), jnp.asarray(o.half), 1.0, GEO)
-    field = geodesic.distance_field(grid, goal, GEO)
-    f = np.asarray(field)
-    centers = np.asarray(geodesic.cell_centers(grid.origin, GEO))
-    # open floor: free cells whose 11x11 neighbourhood is free (the Go2 is 0.7 m long, its knees
-    # reach 0.36 m behind the trunk, beyond the 0.3 m clearance of a single free cell)
-    clear = geodesic.open_floor(grid.free)  # [G, G] free cells with a free 11x11 neighbourhood
+    g = helpers.goal_house(2)
+    scene, f, centers, clear = g.scene, g.f, g.centers, g.clear  # clear: open floor (tests/helpers.py)
     near = centers[tuple(np.argwhere(clear & (f > 0.3) & (f < 0.8))[0])]  # within D_s of the goal set
-    far = centers[tuple(np.argwhere(clear & np.isfinite(f) & (f > 3.0))[0])]
+    far = centers[tuple(helpers.far_cells(g)[0])]
+    field = g.field
     fields = jnp.stack([field] * nav.MAX_SUBTASKS)
     world = physics.make_world(PhysicsConfig())
     envs = {lh: nav.NavEnv(world, standing_policy(), nav.NavConfig(long_horizon=lh, camera=CAM, max_control_steps=60))

@@ -13,8 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tests.nav.test_env import standing_policy
-from vln_jax.config import CameraConfig, ConfigError, GeodesicConfig, PhysicsConfig
+from tests import helpers
+from tests.helpers import GEO, standing_policy
+from vln_jax.config import CameraConfig, ConfigError, PhysicsConfig
 from vln_jax.eval import closed_loop as cl
 from vln_jax.locomotion import env as loco_env
 from vln_jax.locomotion import policy as loco_policy
@@ -26,10 +27,7 @@ from vln_jax.train import checkpoint, loop
 from vln_jax.train import dagger as D
 from vln_jax.train.config import OptimConfig
 from vln_jax.world import camera, geodesic, physics, render
-from vln_jax.world.scene import generate_house
-from vln_jax.world.scene_arrays import stack
 
-GEO = GeodesicConfig()
 CAM = CameraConfig(width=16, height=16)
 T = 4  # decisions per rollout
 SHIPPED = os.path.join(os.path.dirname(__file__), "..", "..", "data", "policies", "go2_joystick", "policy.npz")
@@ -176,17 +174,8 @@ def _policy():
 
 @pytest.fixture(scope="module")
 def setup():
-    house = generate_house(2)
-    scene = house.to_arrays()
-    grid = geodesic.occupancy_grid(scene, GEO)
-    o = house.objects[0]
-    goal = geodesic.goal_mask_object(grid, jnp.asarray(o.center), jnp.asarray(o.half), 1.0, GEO)
-    field = geodesic.distance_field(grid, goal, GEO)
-    f = np.asarray(field)
-    centers = np.asarray(geodesic.cell_centers(grid.origin, GEO))
-    clear = geodesic.open_floor(grid.free)  # [G, G] free cells with a free 11x11 neighbourhood
-    far = np.argwhere(clear & np.isfinite(f) & (f > 3.0))
-    starts = np.stack([np.r_[centers[tuple(far[i])], 1.2 * i + 0.4] for i in (0, len(far) // 2)]).astype(np.float32)
+    g = helpers.goal_house(2)  # house 2, goal field to its first object (tests/helpers.py)
+    starts = helpers.far_starts(g, yaw=lambda i: 1.2 * i + 0.4)
     base = navigator.preset("small")  # made tinier: XLA:CPU compile time dominates this file
     vision = base.vision.replace(image_height=32, image_width=32, resnet_stem_width=8, resnet_depths=(1, 1),
                                  resnet_widths=(8, 16), depth_height=32, depth_width=32, depth_channels=(8, 8),
@@ -196,12 +185,7 @@ def setup():
     ids = np.zeros((2, ncfg.language.max_len), np.int32)
     ids[:, :5] = [2, 10, 11, 12, 3]
     ids[1, 1] = 20
-    mask = ids > 0
-    eps = cl.EpisodeInputs(
-        scene=stack([scene, scene]), free=jnp.stack([grid.free] * 2),
-        fields=jnp.stack([jnp.stack([field] * nav.MAX_SUBTASKS)] * 2),
-        n_subtasks=jnp.ones(2, jnp.int32), start=jnp.asarray(starts), ids=jnp.asarray(ids),
-        lang_mask=jnp.asarray(mask))
+    eps = helpers.two_episodes(g, starts, ids)
     policy, scale = _policy()
     env = nav.NavEnv(physics.make_world(PhysicsConfig()), policy,
                      nav.NavConfig(camera=CAM, max_control_steps=20 * T, action_scale=scale))
@@ -288,8 +272,13 @@ def test_buffer_holds_expert_labels_of_student_visited_states(run):
     # 4. the stored frame of a student-visited state is the observation at its recorded pose
     i, t = 2, T - 1
     scene = jax.tree.map(lambda x: x[int(ep[i])], eps.scene)
-    cp, cq = camera.camera_pose(jnp.asarray(d["pos"][i, t]), jnp.asarray(d["quat"][i, t]), CAM.mount)
-    r, dp = cl.navigator_frame_inputs(render.render(scene, cp, cq, CAM), ncfg)
+
+    @jax.jit  # one compile (eager op-by-op rendering is several times slower on CPU)
+    def frame(p, q):
+        cp, cq = camera.camera_pose(p, q, CAM.mount)
+        return cl.navigator_frame_inputs(render.render(scene, cp, cq, CAM), ncfg)
+
+    r, dp = frame(jnp.asarray(d["pos"][i, t]), jnp.asarray(d["quat"][i, t]))
     np.testing.assert_allclose(np.asarray(d["rgb"][i, t]), np.asarray(r[0]), atol=1e-5)
     np.testing.assert_allclose(np.asarray(d["depth"][i, t]), np.asarray(dp[0]), atol=1e-5)
     # the first observation of every episode is its start pose

@@ -1,0 +1,78 @@
+"""Shared test setup: a standing locomotion policy and one house with a goal field and open-floor
+starts (tests/nav/test_env.py, tests/eval/test_closed_loop.py and tests/train/test_dagger.py all
+use house 2 with a goal at its first object)."""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vln_jax.config import GeodesicConfig
+from vln_jax.locomotion.policy import PolicyParams
+from vln_jax.world import geodesic
+from vln_jax.world.scene import House, generate_house
+from vln_jax.world.scene_arrays import SceneArrays
+
+GEO = GeodesicConfig()
+
+
+def standing_policy() -> PolicyParams:
+    """All-zero weights: the joint targets are the home pose (the robot stands)."""
+    z = lambda *s: jnp.zeros(s, jnp.float32)
+    return PolicyParams(z(45), jnp.ones(45, jnp.float32), (z(45, 8), z(8, 24)), (z(8), z(24)))
+
+
+class GoalHouse(NamedTuple):
+    house: House
+    scene: SceneArrays
+    grid: geodesic.Grid
+    field: jax.Array  # [G, G] geodesic metres to the goal set (inf: unreachable)
+    f: np.ndarray  # the field on the host
+    centers: np.ndarray  # [G, G, 2] cell centres (world xy)
+    clear: np.ndarray  # [G, G] open floor: free cells with a free 11x11 neighbourhood
+
+
+@functools.cache
+def goal_house(seed: int = 2, geo: GeodesicConfig = GEO) -> GoalHouse:
+    """House ``seed``, its occupancy grid and the geodesic field to within 1 m of its first object
+    (built once per process; the arrays are immutable)."""
+    house = generate_house(seed)
+    scene = house.to_arrays()
+    grid = geodesic.occupancy_grid(scene, geo)
+    o = house.objects[0]
+    goal = geodesic.goal_mask_object(grid, jnp.asarray(o.center), jnp.asarray(o.half), 1.0, geo)
+    field = geodesic.distance_field(grid, goal, geo)
+    centers = np.asarray(geodesic.cell_centers(grid.origin, geo))
+    # open floor: free cells whose 11x11 neighbourhood is free (the Go2 is 0.7 m long, its knees
+    # reach 0.36 m behind the trunk, beyond the 0.3 m clearance of a single free cell)
+    clear = np.asarray(geodesic.open_floor(grid.free))
+    return GoalHouse(house, scene, grid, field, np.asarray(field), centers, clear)
+
+
+def far_cells(g: GoalHouse, min_dist: float = 3.0) -> np.ndarray:
+    """[N, 2] grid indices of open-floor cells with a finite geodesic distance > ``min_dist``."""
+    return np.argwhere(g.clear & np.isfinite(g.f) & (g.f > min_dist))
+
+
+def far_starts(g: GoalHouse, yaw) -> np.ndarray:  # noqa: ANN001
+    """[2, 3] (x, y, yaw) starts 3+ m from the goal: the first and the middle far cell, where
+    ``yaw(i)`` gives the yaw for far cell ``i``."""
+    far = far_cells(g)
+    return np.stack([np.r_[g.centers[tuple(far[i])], yaw(i)] for i in (0, len(far) // 2)]).astype(np.float32)
+
+
+def two_episodes(g: GoalHouse, starts: np.ndarray, ids: np.ndarray):  # noqa: ANN201
+    """``closed_loop.EpisodeInputs`` of 2 one-subtask episodes in house ``g`` (token ids [2, L])."""
+    from vln_jax.eval import closed_loop as cl
+    from vln_jax.nav import env as nav
+    from vln_jax.world.scene_arrays import stack
+
+    return cl.EpisodeInputs(
+        scene=stack([g.scene, g.scene]), free=jnp.stack([g.grid.free] * 2),
+        fields=jnp.stack([jnp.stack([g.field] * nav.MAX_SUBTASKS)] * 2),
+        n_subtasks=jnp.ones(2, jnp.int32), start=jnp.asarray(starts), ids=jnp.asarray(ids),
+        lang_mask=jnp.asarray(ids > 0))
