@@ -116,6 +116,8 @@ def test_house_split_action_plot_and_refused_checkpoints(dataset, tmp_path):
     assert t["split"] == "house" and t["houses_train_val"] == [2, 1]
     assert (t["n_train"], t["n_val"]) == (4, 2) and t["n_truncated_instructions"] == 0
     assert cfg_json["vocab"]["size"] > 5 and len(cfg_json["vocab"]["sha256"]) == 64
+    wd = cfg_json["weight_decay_counts"]  # kernels / tables decayed; biases, LayerNorm not
+    assert wd["decayed"] > wd["not_decayed"] > 0 and wd["not_decayed_tensors"] > 0
     conf = json.load(open(os.path.join(run, "confusion.json")))
     counts = conf["action_counts"]
     assert sum(counts["val"]) == out["val"]["n_valid"] and len(counts["train"]) == 3

@@ -414,13 +414,18 @@ def train(
                   "houses_train_val": n_houses, "n_truncated_instructions": arrays.num_truncated,
                   "devices": mesh.size, "processes": jax.process_count(), **info},
     }
-    if lead:
-        with open(os.path.join(out_dir, "config.json"), "w") as f:
-            json.dump(run_cfg, f, indent=2, sort_keys=True)
-
     init_key, rng = jax.random.split(jax.random.key(seed))
     params = navigator.init(init_key, cfg)
     opt_state = optim.init(params, ocfg)
+    # weight decay applies to kernels / embedding tables only (model.nn.decay_mask)
+    run_cfg["weight_decay_counts"] = optim.param_counts(params, decay_mask(params))
+    if lead:
+        c = run_cfg["weight_decay_counts"]
+        print(f"weight decay on {c['decayed']:,} elements in {c['decayed_tensors']} tensors; "
+              f"none on {c['not_decayed']:,} in {c['not_decayed_tensors']}")
+    if lead:
+        with open(os.path.join(out_dir, "config.json"), "w") as f:
+            json.dump(run_cfg, f, indent=2, sort_keys=True)
     start, best = 0, float("inf")
     batcher = data_mod.Batcher(len(tr_arr), batch_size, seed)
     path = checkpoint.latest(ckpt_dir) if os.path.isdir(ckpt_dir) else None
