@@ -88,6 +88,11 @@ def test_resume_matches_uninterrupted(dataset, tmp_path):
     with open(os.path.join(part_dir, "log.jsonl")) as f:
         logged = [json.loads(ln) for ln in f]
     np.testing.assert_allclose([r["loss"] for r in logged if r["kind"] == "train"], lf, atol=1e-6)
+    # resuming with another batch size would not continue the same run: refused, field named
+    from vln_jax.train.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match=r"batch_size: checkpoint 2, now 1"):
+        train(CFG, dataset, part_dir, iterations=6, **{**KW, "batch_size": 1})
 
 
 def test_house_split_action_plot_and_refused_checkpoints(dataset, tmp_path):

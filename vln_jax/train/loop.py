@@ -249,6 +249,22 @@ def check_checkpoint(saved: dict[str, Any], cfg: NavigatorConfig, vocab: dict[st
         )
 
 
+# run settings a resumed run must share with the checkpoint's run (``iterations`` may grow)
+RESUME_KEYS: tuple[str, ...] = ("data_dir", "batch_size", "seed", "split", "val_fraction",
+                                "n_train", "n_val")
+
+
+def check_resume(saved: dict[str, Any], current: dict[str, Any], path: str) -> None:
+    """Refuse to resume ``path`` with other data, split, batch size or seed: the loss curve would
+    no longer continue the same run. ``saved`` / ``current`` are the ``train`` sections."""
+    diff = [f"{k}: checkpoint {saved[k]!r}, now {current.get(k)!r}"
+            for k in RESUME_KEYS if k in saved and saved[k] != current.get(k)]
+    if diff:
+        raise checkpoint.CheckpointError(
+            f"{path}: cannot resume with other run settings ({'; '.join(diff)}); "
+            "use a new --out folder or the checkpoint's settings")
+
+
 def checkpoint_navigator_config(path: str) -> NavigatorConfig:
     """The NavigatorConfig the checkpoint folder ``path`` was trained with (including the depth
     normalisation of a native-data run; fields newer than the checkpoint get their defaults)."""
@@ -431,7 +447,9 @@ def train(
     path = checkpoint.latest(ckpt_dir) if os.path.isdir(ckpt_dir) else None
     if path is not None:
         # configs first: another preset / vocab is named before any array is read
-        check_checkpoint(_read_ckpt_config(path), cfg, run_cfg["vocab"], path, precision=True)
+        saved_cfg = _read_ckpt_config(path)
+        check_checkpoint(saved_cfg, cfg, run_cfg["vocab"], path, precision=True)
+        check_resume(saved_cfg.get("train", {}), run_cfg["train"], path)
         params, opt_state, saved_cfg, extra = checkpoint.load(path, params, opt_state)
         rng = jax.random.wrap_key_data(jnp.asarray(extra["rng"]))
         batcher = data_mod.Batcher(len(tr_arr), batch_size, seed, extra["epoch"], extra["position"])
