@@ -948,6 +948,32 @@ def check_out_dir(out: str, cfg: DatasetConfig) -> S.Manifest | None:
     return None
 
 
+
+def open_manifest(out: str, cfg: DatasetConfig, existing: S.Manifest | None,
+                  vocab: str | None) -> tuple[S.Manifest, str]:
+    """(manifest, vocab path) of the dataset in ``out``: leftovers of a killed run removed
+    (``*.tmp``, shards written but never committed), the vocab made or checked, a new manifest
+    and ``config.json`` written when ``existing`` is None."""
+    for n in os.listdir(out):  # leftovers of a killed run
+        if n.endswith(".tmp"):
+            os.remove(os.path.join(out, n))
+    vocab_path = ensure_vocab(out, vocab)
+    vsha = S.sha256_file(vocab_path)
+    cdict = config_dict(cfg)
+    if existing is None:
+        m = S.Manifest(cdict, S.config_hash(cdict), vsha)
+        S.write_json(os.path.join(out, S.CONFIG), cdict)
+        S.save_manifest(out, m)
+    else:
+        m = existing
+        if m.vocab_sha256 != vsha:
+            raise S.DatasetError(f"{out}: vocab.txt changed since the dataset was started (sha256 mismatch)")
+    listed = {s.file for s in m.shards}
+    for n in os.listdir(out):  # a shard written but not committed before a kill: redone by the caller
+        if n.startswith("shard_") and n.endswith(".npz") and n not in listed:
+            os.remove(os.path.join(out, n))
+    return m, vocab_path
+
 def generate(cfg: DatasetConfig, out: str, policy: loco_policy.PolicyParams, *, max_shards: int | None = None,
              progress: bool = True, writer: I.InstructionWriter | None = None, vocab: str | None = None,
              log: Callable[[str], None] = print, pool: Pool | None = None) -> S.Manifest:
@@ -964,24 +990,7 @@ def generate(cfg: DatasetConfig, out: str, policy: loco_policy.PolicyParams, *, 
             return existing
     pool = pool or build_pool(cfg, log)
     os.makedirs(out, exist_ok=True)
-    for n in os.listdir(out):  # leftovers of a killed run
-        if n.endswith(".tmp"):
-            os.remove(os.path.join(out, n))
-    vocab_path = ensure_vocab(out, vocab)
-    vsha = S.sha256_file(vocab_path)
-    cdict = config_dict(cfg)
-    if existing is None:
-        m = S.Manifest(cdict, S.config_hash(cdict), vsha)
-        S.write_json(os.path.join(out, S.CONFIG), cdict)
-        S.save_manifest(out, m)
-    else:
-        m = existing
-        if m.vocab_sha256 != vsha:
-            raise S.DatasetError(f"{out}: vocab.txt changed since the dataset was started (sha256 mismatch)")
-    listed = {s.file for s in m.shards}
-    for n in os.listdir(out):  # a shard written but not committed before a kill: redone below
-        if n.startswith("shard_") and n.endswith(".npz") and n not in listed:
-            os.remove(os.path.join(out, n))
+    m, vocab_path = open_manifest(out, cfg, existing, vocab)
     gen = Generator(cfg, policy, pool, writer, Tokenizer.from_vocab(vocab_path), log)
     # shards already committed but now corrupt are regenerated (chunks are pure functions of k)
     redo = [i for i, s in enumerate(m.shards) if not _shard_ok(out, s, log)]

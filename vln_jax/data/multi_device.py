@@ -201,24 +201,7 @@ def generate_parallel(cfg: G.DatasetConfig, out: str, policy: loco_policy.Policy
     if n_proc > 1:
         _check_layout(out, {"process_index": proc, "process_count": n_proc, "devices_per_process": d_n,
                             "episodes": target})
-    for n in os.listdir(out):
-        if n.endswith(".tmp"):
-            os.remove(os.path.join(out, n))
-    vocab_path = G.ensure_vocab(out, vocab)
-    vsha = S.sha256_file(vocab_path)
-    cdict = G.config_dict(cfg)
-    if existing is None:
-        m = S.Manifest(cdict, S.config_hash(cdict), vsha)
-        S.write_json(os.path.join(out, S.CONFIG), cdict)
-        S.save_manifest(out, m)
-    else:
-        m = existing
-        if m.vocab_sha256 != vsha:
-            raise S.DatasetError(f"{out}: vocab.txt changed since the dataset was started (sha256 mismatch)")
-    listed = {s.file for s in m.shards}
-    for n in os.listdir(out):
-        if n.startswith("shard_") and n.endswith(".npz") and n not in listed:
-            os.remove(os.path.join(out, n))
+    m, vocab_path = G.open_manifest(out, cfg, existing, vocab)
     mg = MultiDeviceGenerator(cfg, policy, mesh, pool, writer, Tokenizer.from_vocab(vocab_path), log)
     # committed shards that are now corrupt: regenerated D at a time (chunks are pure functions of k)
     redo = [i for i, s in enumerate(m.shards) if not G._shard_ok(out, s, log)]
