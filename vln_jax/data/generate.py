@@ -974,6 +974,22 @@ def open_manifest(out: str, cfg: DatasetConfig, existing: S.Manifest | None,
             os.remove(os.path.join(out, n))
     return m, vocab_path
 
+
+def commit_shard(out: str, m: S.Manifest, cfg: DatasetConfig, name: str, chunk: int,
+                 eps: list, st: dict[str, Any]) -> None:
+    """Write chunk ``chunk``'s episodes as shard ``name`` (none when no episode was kept) and
+    commit it to the manifest. A first chunk without a single success fails loudly."""
+    if not eps and st["successes"] == 0 and not cfg.keep_failures and not m.shards:
+        raise RuntimeError(
+            f"no expert episode succeeded in the first chunk of {st['attempts']} attempts: is the "
+            f"locomotion policy walking? (dataset.policy_sha256={cfg.policy_sha256[:12]})")
+    if eps:
+        digest, size = S.write_shard(os.path.join(out, name), eps)
+    else:
+        name, digest, size = "", "", 0
+    m.shards.append(S.ShardInfo(name, chunk, st["attempts"], st["successes"], len(eps), digest, size))
+    S.save_manifest(out, m)
+
 def generate(cfg: DatasetConfig, out: str, policy: loco_policy.PolicyParams, *, max_shards: int | None = None,
              progress: bool = True, writer: I.InstructionWriter | None = None, vocab: str | None = None,
              log: Callable[[str], None] = print, pool: Pool | None = None) -> S.Manifest:
@@ -1043,17 +1059,7 @@ def generate(cfg: DatasetConfig, out: str, policy: loco_policy.PolicyParams, *, 
             jax.block_until_ready(dev)
             pending = (kk + 1, nxt[0], gen.launch(nxt[1])) if nxt is not None else None
             eps, st = gen.finish(atts, dev, m.episodes, n_total - m.episodes)
-            if not eps and st["successes"] == 0 and not cfg.keep_failures and not m.shards:
-                raise RuntimeError(
-                    f"no expert episode succeeded in the first chunk of {st['attempts']} attempts: is the "
-                    f"locomotion policy walking? (dataset.policy_sha256={cfg.policy_sha256[:12]})")
-            name = shard_name(kk)
-            if eps:
-                digest, size = S.write_shard(os.path.join(out, name), eps)
-            else:
-                name, digest, size = "", "", 0
-            m.shards.append(S.ShardInfo(name, kk, st["attempts"], st["successes"], len(eps), digest, size))
-            S.save_manifest(out, m)
+            commit_shard(out, m, cfg, shard_name(kk), kk, eps, st)
             state["base_att"], state["base_succ"] = m.attempts, m.successes
             with open(run_log, "a") as f:
                 f.write(json.dumps({"chunk": kk, **st, "elapsed_s": time.perf_counter() - t_start}) + "\n")

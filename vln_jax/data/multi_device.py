@@ -265,17 +265,7 @@ def generate_parallel(cfg: G.DatasetConfig, out: str, policy: loco_policy.Policy
                         f"{m.episodes}/{target} episodes after dataset.max_attempt_factor={cfg.max_attempt_factor} "
                         f"x episodes attempts; is the locomotion policy walking?")
                 eps, st = mg.finish(atts[d], host, d, m.episodes, target - m.episodes)
-                if not eps and st["successes"] == 0 and not cfg.keep_failures and not m.shards:
-                    raise RuntimeError(
-                        f"no expert episode succeeded in the first chunk of {st['attempts']} attempts: is the "
-                        f"locomotion policy walking? (dataset.policy_sha256={cfg.policy_sha256[:12]})")
-                name = shard_file(k, proc, n_proc)
-                if eps:
-                    digest, size = S.write_shard(os.path.join(out, name), eps)
-                else:
-                    name, digest, size = "", "", 0
-                m.shards.append(S.ShardInfo(name, k, st["attempts"], st["successes"], len(eps), digest, size))
-                S.save_manifest(out, m)
+                G.commit_shard(out, m, cfg, shard_file(k, proc, n_proc), k, eps, st)
                 with open(run_log, "a") as f:
                     f.write(json.dumps({"chunk": k, "device": d, "devices": d_n, **st, "group_wait_s": wait_s,
                                         "elapsed_s": time.perf_counter() - t_start}) + "\n")
