@@ -55,19 +55,16 @@ h10 = jax.device_get(mg.launch(mg.inputs([1, 0])[1]))
 same = jax.tree.map(lambda x, y: bool(np.array_equal(x[0], y[1]) and np.array_equal(x[1], y[0])), h01, h10)
 res["device_independent"] = all(jax.tree.leaves(same))
 res["sharded"] = list(mg.launch(mg.inputs([0, 1])[1]).outcome.success.sharding.spec)
-print("RESULT " + json.dumps(res))
-"""
-
-ONE = SETUP + """
-m = G.generate(CFG, os.path.join(out, "single"), POLICY, progress=False, log=quiet)
-res["hash"] = m.dataset_hash()
+# plain generate.generate runs on one device (the default one), in this same process
+res["single_hash"] = G.generate(CFG, os.path.join(out, "single"), POLICY, progress=False, log=quiet,
+                                pool=pool).dataset_hash()
 print("RESULT " + json.dumps(res))
 """
 
 
 def run(script: str, devices: int, out: str) -> dict:
     env = dict(os.environ, JAX_PLATFORMS="cpu", NCCL_NVLS_ENABLE="0",
-               XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+               XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}")
     p = subprocess.run([sys.executable, "-c", textwrap.dedent(script), out], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=300)
     for line in p.stdout.splitlines():
@@ -106,11 +103,9 @@ def test_two_devices_valid_shards_deterministic_resumable(two):
         assert all(S.sha256_file(os.path.join(root, s.file)) == s.sha256 for s in m.shards)
 
 
-def test_one_device_generate_equals_two_devices(two, tmp_path):
+def test_one_device_generate_equals_two_devices(two):
     _, r2 = two
-    r1 = run(ONE, 1, str(tmp_path))
-    assert r1["devices"] == 1
-    assert r1["hash"] == r2["hashes"][0], "plain generate() on 1 device and 2-device generation differ"
+    assert r2["single_hash"] == r2["hashes"][0], "plain generate() on 1 device and 2-device generation differ"
 
 
 def test_layout_helpers():
