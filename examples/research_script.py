@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> dict:
     pos, quat = jax.vmap(lambda s: camera.camera_pose(
         jnp.array([s[0], s[1], 0.3]), jnp.array([jnp.cos(s[2] / 2), 0, 0, jnp.sin(s[2] / 2)]), cam.mount))(
         jnp.asarray(np.stack(starts)))
-    frames = render.render_batch(stack(scenes), pos, quat, cam)
+    frames = render.render_batch_jit(stack(scenes), pos, quat, cam)
     print("frames:", frames.rgb.shape, frames.depth.shape, "valid:", np.asarray(frames.valid))
 
     # 3. nav env + shipped locomotion policy; a batch of episodes
