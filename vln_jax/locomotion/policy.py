@@ -116,8 +116,13 @@ def save_policy(path: str, params: PolicyParams, meta: dict[str, Any]) -> None:
     for i, (w, b) in enumerate(zip(params.kernels, params.biases)):
         arrays[f"kernel_{i}"] = np.asarray(w, np.float32)
         arrays[f"bias_{i}"] = np.asarray(b, np.float32)
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
+    save_npz_atomic(path, arrays)
+
+
+def save_npz_atomic(path: str, arrays: dict[str, np.ndarray]) -> None:
+    """Write ``arrays`` as ``path`` (.npz) via a synced temporary file and a rename, so a kill
+    leaves the old file or the new one, never half of one."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.tmp"
     with open(tmp, "wb") as f:
         np.savez(f, **arrays)

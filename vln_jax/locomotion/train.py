@@ -85,12 +85,7 @@ def save_train_state(path: str, params: Any, env_steps: int) -> None:
     leaves = jax.tree_util.tree_flatten_with_path(params)[0]
     arrays = {jax.tree_util.keystr(k): np.asarray(v) for k, v in leaves}
     arrays["__env_steps__"] = np.asarray(int(env_steps), np.int64)
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    policy_lib.save_npz_atomic(path, arrays)
 
 
 def load_train_state(path: str, template: Any) -> tuple[Any, int]:

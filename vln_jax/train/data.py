@@ -90,6 +90,16 @@ def preprocess_fn(vc: VisionConfig):
     return f
 
 
+
+def padded_arrays(n: int, t_max: int, max_len: int, vision: VisionConfig) -> tuple[np.ndarray, ...]:
+    """Zeroed (ids [n, max_len] int32, lang_mask [n, max_len] bool, rgb [n, t_max, h, w, 3] f32,
+    depth [n, t_max, dh, dw, 1] f32, actions [n, t_max] int32, valid [n, t_max] bool): the
+    fields of :class:`EpisodeArrays`, filled episode by episode by the encoders."""
+    h, w, dh, dw = vision.image_height, vision.image_width, vision.depth_height, vision.depth_width
+    return (np.zeros((n, max_len), np.int32), np.zeros((n, max_len), bool),
+            np.zeros((n, t_max, h, w, 3), np.float32), np.zeros((n, t_max, dh, dw, 1), np.float32),
+            np.zeros((n, t_max), np.int32), np.zeros((n, t_max), bool))
+
 def encode_episodes(
     episodes: Sequence[Go2Episode],
     tokenizer: Tokenizer,
@@ -102,13 +112,7 @@ def encode_episodes(
         raise ValueError("encode_episodes: no episodes")
     t_max = max(len(e.actions) for e in episodes) if t_max is None else int(t_max)
     n = len(episodes)
-    h, w, dh, dw = vision.image_height, vision.image_width, vision.depth_height, vision.depth_width
-    ids = np.zeros((n, max_len), np.int32)
-    lmask = np.zeros((n, max_len), bool)
-    rgb = np.zeros((n, t_max, h, w, 3), np.float32)
-    depth = np.zeros((n, t_max, dh, dw, 1), np.float32)
-    actions = np.zeros((n, t_max), np.int32)
-    valid = np.zeros((n, t_max), bool)
+    ids, lmask, rgb, depth, actions, valid = padded_arrays(n, t_max, max_len, vision)
     frames = preprocess_fn(vision)
     n_trunc = 0
     for i, ep in enumerate(episodes):

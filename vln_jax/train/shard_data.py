@@ -206,13 +206,7 @@ def encode_native(
     eps = ds.episodes
     t_max = max(e.num_actions for e in eps) if t_max is None else int(t_max)
     n = len(eps)
-    h, w, dh, dw = vision.image_height, vision.image_width, vision.depth_height, vision.depth_width
-    ids = np.zeros((n, max_len), np.int32)
-    lmask = np.zeros((n, max_len), bool)
-    rgb = np.zeros((n, t_max, h, w, 3), np.float32)
-    depth = np.zeros((n, t_max, dh, dw, 1), np.float32)
-    actions = np.zeros((n, t_max), np.int32)
-    valid = np.zeros((n, t_max), bool)
+    ids, lmask, rgb, depth, actions, valid = data_mod.padded_arrays(n, t_max, max_len, vision)
     n_trunc = 0
     for i, e in enumerate(eps):
         where = f"episode {e.index} ({e.shard})"
