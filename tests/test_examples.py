@@ -1,14 +1,8 @@
-"""The README's research script runs (the documented API cannot rot)."""
-
-import os
+"""The README's research script runs (the documented API cannot rot), with the shipped policy."""
 
 import numpy as np
-import pytest
-
-POLICY = "data/policies/go2_joystick/policy.npz"
 
 
-@pytest.mark.skipif(not os.path.exists(POLICY), reason=f"{POLICY} not shipped yet (Locomotion issue)")
 def test_research_script_runs():
     from examples import research_script
 

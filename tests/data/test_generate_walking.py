@@ -19,9 +19,7 @@ from vln_jax.nav.tasks import TaskConfig
 
 POLICY = os.path.join(os.path.dirname(__file__), "..", "..", "data", "policies", "go2_joystick", "policy.npz")
 
-pytestmark = pytest.mark.skipif(not os.path.isfile(POLICY), reason=(
-    f"trained locomotion policy {os.path.normpath(POLICY)} is absent (train it with `make locomotion`); "
-    "real walking cannot be tested with the standing policy"))
+# the trained policy ships with the repo: a missing file fails the load, it is never skipped
 
 
 # KNOWN FAILURE with the shipped interim policy (it does not turn in place): 17% expert success

@@ -37,7 +37,7 @@ def _yaw(qpos: np.ndarray) -> np.ndarray:
 @pytest.fixture(scope="module")
 def run():
     if not SHIPPED.is_file():
-        pytest.skip(f"shipped locomotion policy {SHIPPED} does not exist yet (train it first)")
+        pytest.fail(f"shipped locomotion policy {SHIPPED} is missing: it must be committed")
     params, meta = P.load_policy(str(SHIPPED), obs_size=E.OBS_SIZE)
     cfg = L.eval_config(L.env_config_from_meta(meta), "flat", 0)
     env = L.flat_env(cfg)

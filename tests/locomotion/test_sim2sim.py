@@ -147,7 +147,7 @@ def test_observation_mirror_equals_policy_observation(obs_fn, pol):
 
 def test_shipped_policy_tracks_forward_in_c_mujoco_like_mjx(pol):
     if not SHIPPED.is_file():
-        pytest.skip(f"shipped locomotion policy {SHIPPED} does not exist yet (train it first)")
+        pytest.fail(f"shipped locomotion policy {SHIPPED} is missing: it must be committed")
     params, meta = P.load_policy(str(SHIPPED), obs_size=E.OBS_SIZE)
     cfg = L.eval_config(L.env_config_from_meta(meta), "flat", 0)
     env = L.flat_env(cfg)
