@@ -60,7 +60,11 @@ class RewardConfig:
     stand_still: float = -1.0  # sum |q - home| when the command is ~zero
     termination: float = -1.0  # 1 on a fall (not on time-out)
     pose: float = 0.5  # exp(-sum w (q - home)^2), w = (1, 1, 0.1) per leg
-    tracking_sigma: float = 0.25  # (m/s)^2 and (rad/s)^2
+    tracking_sigma: float = 0.25  # (m/s)^2, of tracking_lin_vel
+    # (rad/s)^2, of tracking_ang_vel. With 0.25 (Playground's, shared with the linear term)
+    # standing still on the navigator's (0, 0, 0.5) still earns exp(-1) = 0.37 of the turning
+    # reward, and two runs learned to stand there; 0.1 leaves exp(-2.5) = 0.08
+    tracking_ang_sigma: float = 0.1
     air_time_target: float = 0.1  # seconds
     clip_negative: bool = True  # total reward per step clipped at >= 0 (Playground's recipe)
 
@@ -68,6 +72,7 @@ class RewardConfig:
         for name in REWARD_TERMS:
             _check_float(self, name, -1000.0, 1000.0)
         _check_float(self, "tracking_sigma", 0.0, 10.0, lo_open=True)
+        _check_float(self, "tracking_ang_sigma", 0.0, 10.0, lo_open=True)
         _check_float(self, "air_time_target", 0.0, 2.0)
 
 

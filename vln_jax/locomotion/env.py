@@ -378,7 +378,7 @@ class JoystickEnv(Env):
         tau = data.actuator_force  # [12]
         return {
             "tracking_lin_vel": jnp.exp(-jnp.sum((cmd[:2] - linvel[:2]) ** 2) / rc.tracking_sigma),
-            "tracking_ang_vel": jnp.exp(-((cmd[2] - gyro[2]) ** 2) / rc.tracking_sigma),
+            "tracking_ang_vel": jnp.exp(-((cmd[2] - gyro[2]) ** 2) / rc.tracking_ang_sigma),
             "lin_vel_z": linvel[2] ** 2,
             "ang_vel_xy": jnp.sum(gyro[:2] ** 2),
             "orientation": jnp.sum(gravity[:2] ** 2),
