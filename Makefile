@@ -4,9 +4,9 @@ VENV    := .venv
 VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 OUT     ?= outputs/demo
-# No persistent compilation cache by default: on the 2-core CPU an empty cache made
-# tests/nav/test_env.py take 90 s instead of 25 s (and a warm one 26 s), measured 2026-12-12.
-# Set JAX_COMPILATION_CACHE_DIR yourself to use one (the GPU prelude tools/gpu_env.sh does).
+# tests/conftest.py turns on a persistent compilation cache in .jax_cache (0.5 s minimum):
+# a warm cache makes a second `make test` much faster; a cold one costs about nothing.
+# Runners use one only if JAX_COMPILATION_CACHE_DIR is set (the GPU prelude tools/gpu_env.sh does).
 export JAX_DEFAULT_MATMUL_PRECISION ?= highest
 export MUJOCO_GL ?= disable
 export PYTHONUNBUFFERED := 1
