@@ -1,12 +1,11 @@
 """The generator with the trained locomotion policy (real walking): the expert reaches goals a few
-metres away and the kept episodes move forward. Skipped until data/policies/go2_joystick/
-policy.npz exists (the Locomotion issue trains it on a GPU)."""
+metres away and the kept episodes move forward. data/policies/go2_joystick/policy.npz is
+committed: a missing file fails."""
 
 import dataclasses
 import os
 
 import numpy as np
-import pytest
 
 from vln_jax.config import CameraConfig, GeodesicConfig, SceneConfig
 from vln_jax.data import generate as G
@@ -22,9 +21,6 @@ POLICY = os.path.join(os.path.dirname(__file__), "..", "..", "data", "policies",
 # the trained policy ships with the repo: a missing file fails the load, it is never skipped
 
 
-# KNOWN FAILURE with the shipped interim policy (it does not turn in place): 17% expert success
-# over 24 attempts on CPU (2026-12-12). strict: passing again is an XPASS failure.
-@pytest.mark.xfail(strict=True, reason="interim locomotion policy does not turn in place (Locomotion issue open)")
 def test_expert_walks_to_goals(tmp_path):
     params, meta = load_policy(POLICY, obs_size=OBS_SIZE)
     cfg = G.DatasetConfig(

@@ -1,8 +1,8 @@
 """The shipped locomotion policy (data/policies/go2_joystick/policy.npz) on the MJX flat floor,
 noise and pushes off: 4 envs stay upright for 2 s and walk > 0.8 m forward under 0.6 m/s
 (1.2 m if tracked from the first step); 4 envs per turn command turn by 1.0 rad (0.5 rad/s for
-2 s) within 15%. One batched rollout of 12 envs, compiled once. Skipped only while the file
-does not exist. The bad-input test always runs: missing, truncated and mis-sized policy files
+2 s) within 15%. One batched rollout of 12 envs, compiled once. A missing file fails (it is
+committed). The bad-input test always runs: missing, truncated and mis-sized policy files
 raise PolicyFileError naming the file (and the size mismatch), also through the benchmark CLI.
 """
 
@@ -58,14 +58,6 @@ def test_shipped_policy_stays_upright_and_walks_forward(run):
     assert np.all(q1[:, 2] > run["cfg"].min_height + 0.05), f"trunk heights {q1[:, 2]}"
 
 
-# KNOWN FAILURE of the shipped interim policy (30.5M PPO steps, 2026-12-12, H200): it walks
-# forward (0.63 m/s under 0.6) but barely turns in place (0.30-0.50 rad in 2 s here, expected
-# 1.0; steady-state yaw rate ~0.02 rad/s in bench/results/locomotion_quality_cpu.json). strict:
-# a policy that passes turns this into an XPASS failure, so the marker must then be removed.
-TURN_XFAIL = pytest.mark.xfail(strict=True, reason="interim policy does not turn in place (Locomotion issue open)")
-
-
-@TURN_XFAIL
 @pytest.mark.parametrize("which,sign", [(1, 1.0), (2, -1.0)], ids=["left", "right"])
 def test_shipped_policy_turns_by_the_commanded_angle(run, which, sign):
     sl = slice(which * N, (which + 1) * N)
