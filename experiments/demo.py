@@ -163,7 +163,7 @@ def physics_demo(house, cfg: WorldConfig, seconds: float, out: str) -> dict:
 
 
 def demo_dataset_config(episodes: int, seed: int, policy_sha256: str):  # noqa: ANN201
-    """Two small houses, short routes (the interim policy barely turns in place), 32 px frames."""
+    """Two small houses, short routes (1-2.5 m, so the CPU demo stays a few minutes), 32 px frames."""
     from vln_jax.config import CameraConfig, GeodesicConfig, SceneConfig
     from vln_jax.data.generate import DatasetConfig
     from vln_jax.nav.env import NavConfig
@@ -252,9 +252,8 @@ def write_demo_report(path: str, out: dict, timings: dict) -> str:
     ev = out["eval"]
     if ev.get("forward", {}).get("success") is not None and ev.get("forward", {}).get("success") >= max(
             r.get("success", 0.0) for r in ev.values()):
-        lines += ["", "Always-forward does as well as every agent here: with the interim locomotion policy",
-                  "(it does not turn in place) the expert only succeeds on short, nearly straight routes,",
-                  "so these episodes do not need turns. See README, Locomotion."]
+        lines += ["", "Always-forward does as well as every agent here: the demo's routes are 1-2.5 m",
+                  "and the navigator trains for a few iterations, so this shows the pipeline, not a result."]
     lines += ["", "Per-agent reports, maps, the navigator's video and attention plot: `eval_<agent>/`.",
               "", "Timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()), ""]
     with open(path, "w") as f:
