@@ -49,11 +49,14 @@ def git_commit() -> str:
         return os.environ.get("VLN_COMMIT", "unknown")
 
 
-def time_fn(fn: Callable[[], Any], reps: int = 5, warmup: int = 1) -> dict[str, float]:
-    """Median wall time of ``fn()`` (blocked until ready), after ``warmup`` calls."""
+def time_fn(fn: Callable[[], Any], reps: int = 5, warmup: int = 1, label: str | None = None) -> dict[str, float]:
+    """Median wall time of ``fn()`` (blocked until ready), after ``warmup`` calls; with ``label``,
+    prints the first call's time (compile + run) as soon as it is known."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn())
     first = time.perf_counter() - t0
+    if label:
+        print(f"  {label}: first call {first:.1f} s", flush=True)
     for _ in range(warmup - 1):
         jax.block_until_ready(fn())
     ts = []

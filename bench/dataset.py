@@ -128,6 +128,8 @@ def run_batch(args, rest, batch: int, pool, policy) -> dict:  # noqa: ANN001
         dev_arr = jax.tree.map(jnp.asarray, arr0)
         compiled = gen._rollout.lower(gen.policy, gen.tables, dev_arr, jnp.int32(0)).compile()
         compile_s = time.perf_counter() - t0
+        print(f"  B={batch}: rollout compiled in {compile_s:.1f} s; running {cfg.attempts_per_chunk} attempts x "
+              f"{args.chunks} chunk(s)", flush=True)
         gen._rollout = compiled
         # the timed pipeline: launch k, sample k + 1 on the host, wait, launch k + 1, finish + write k
         t_start = time.perf_counter()
@@ -166,6 +168,7 @@ def run_batch(args, rest, batch: int, pool, policy) -> dict:  # noqa: ANN001
             "iterations": iters, "utilisation": busy / max(1, iters * cfg.slots),
             "mean_actions_per_episode": kept_actions / kept if kept else None,
         }
+        print(f"  B={batch}: {attempts} attempts, {kept} kept in {wall:.1f} s; timing bare physics", flush=True)
         phys = bare_physics(gen, args.physics_decisions)
         row["policy_physics_ctrl_steps_per_s"] = phys["policy_physics"]["ctrl_steps_per_s"]
         row["mjx_only_ctrl_steps_per_s"] = phys["mjx_only"]["ctrl_steps_per_s"]

@@ -91,7 +91,7 @@ def run_batch(args, cfg, pool, policy, ncfg, params, batch: int) -> dict:  # noq
     row: dict = {"batch": batch, "res": args.res, "decisions": args.decisions, "budget_decisions": budget}
 
     whole = slim_rollout(cl.make_rollout(env, agent, decisions=args.decisions))
-    t = time_fn(lambda: whole(params, tb, idx, key), reps=args.reps)
+    t = time_fn(lambda: whole(params, tb, idx, key), reps=args.reps, label=f"B={batch} whole rollout")
     row["whole_s"] = t["min_s"]
     row["whole_compile_s"] = t["first_call_s"] - t["min_s"]
     row["s_per_decision"] = t["min_s"] / args.decisions
@@ -106,7 +106,7 @@ def run_batch(args, cfg, pool, policy, ncfg, params, batch: int) -> dict:  # noq
     lang = jax.jit(jax.vmap(lambda e: agent.init(params, e)[0]))
     for name, fn in (("model", lambda: model(carry, states, keys)), ("physics", lambda: phys(states)),
                      ("render", lambda: rend(states)), ("language", lambda: lang(ep))):
-        tt = time_fn(fn, reps=args.reps)
+        tt = time_fn(fn, reps=args.reps, label=f"B={batch} {name}")
         row[f"{name}_s"] = tt["min_s"]
         row[f"{name}_compile_s"] = tt["first_call_s"] - tt["min_s"]
     parts = row["model_s"] + row["physics_s"] + row["render_s"]
