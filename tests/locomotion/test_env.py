@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from vln_jax.locomotion import env as E
+from vln_jax.config import ConfigError
 from vln_jax.locomotion.config import REWARD_TERMS, CommandConfig, LocomotionConfig, preset
 from vln_jax.world import physics
 
@@ -93,6 +94,17 @@ def test_command_sampling_covers_navigation_and_standing():
     sw = np.asarray(jax.vmap(lambda k: E.sample_command(k, cfg, jnp.bool_(True)))(keys[:500]))
     allowed = np.concatenate([nav, np.zeros((1, 3))])
     assert np.all(np.any(np.all(np.isclose(sw[:, None], allowed[None], atol=1e-6), -1), -1))
+
+
+def test_nav_weights_set_the_odds_of_each_navigation_command():
+    cfg = LocomotionConfig(command=CommandConfig(stand_prob=0.0, nav_prob=1.0, nav_weights=(1.0, 0.0, 3.0)))
+    keys = jax.random.split(jax.random.PRNGKey(1), 4000)
+    cmds = np.asarray(jax.vmap(lambda k: E.sample_command(k, cfg, jnp.bool_(False)))(keys))
+    frac = [np.mean(np.all(np.isclose(cmds, c, atol=1e-6), axis=1)) for c in E.nav_commands(cfg)]
+    assert frac[1] == 0.0  # weight 0: never turn left
+    assert abs(frac[0] - 0.25) < 0.03 and abs(frac[2] - 0.75) < 0.03, frac
+    with pytest.raises(ConfigError, match="env.command.nav_weights"):
+        CommandConfig(nav_weights=(0.0, 0.0, 0.0))
 
 
 def test_switching_block_changes_command_every_0p4_s(setup):

@@ -92,6 +92,9 @@ class CommandConfig:
     switch_s: float = 0.4  # seconds per command in a switching block (the navigator's)
     nav_forward: float = 0.6  # m/s of "Move forward"
     nav_yaw_rate: float = 0.5  # rad/s of "Turn left" / "Turn right"
+    # relative odds of (forward, left, right) when a navigation triple is drawn; a fine-tune can
+    # weight the command the policy tracks worst
+    nav_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
     def __post_init__(self) -> None:
         _check_float(self, "min_vx", -2.0, 0.0)
@@ -110,6 +113,12 @@ class CommandConfig:
         _check_float(self, "switch_s", 0.02, 100.0)
         _check_float(self, "nav_forward", 0.0, 3.0)
         _check_float(self, "nav_yaw_rate", 0.0, 4.0)
+        w = self.nav_weights
+        if len(w) != 3 or any(not (0.0 <= float(x) <= 100.0) for x in w) or sum(w) <= 0.0:
+            raise ConfigError(
+                f"env.command.nav_weights={w}: must be 3 numbers in [0, 100] (forward, left, right) "
+                "with a positive sum"
+            )
 
 
 @dataclass(frozen=True)

@@ -88,14 +88,15 @@ def nav_commands(cfg: LocomotionConfig) -> np.ndarray:
 
 def sample_command(key: jax.Array, cfg: LocomotionConfig, switching: jax.Array) -> jax.Array:
     """[3] a command: standing (stand_prob), a navigation triple (nav_prob, always when
-    ``switching``, bar standing) or uniform in the command box."""
+    ``switching``, bar standing; drawn with odds ``nav_weights``) or uniform in the command box."""
     c = cfg.command
     k_mode, k_nav, k_u = jax.random.split(key, 3)
     u = jax.random.uniform(k_mode)
     lo = jnp.array([c.min_vx, -c.max_vy, -c.max_yaw_rate], dtype=jnp.float32)
     hi = jnp.array([c.max_vx, c.max_vy, c.max_yaw_rate], dtype=jnp.float32)
     uniform = jax.random.uniform(k_u, (3,), minval=lo, maxval=hi)
-    nav = jnp.asarray(nav_commands(cfg))[jax.random.randint(k_nav, (), 0, 3)]
+    logits = jnp.log(jnp.asarray(c.nav_weights, jnp.float32))  # [3]; weight 0 -> never
+    nav = jnp.asarray(nav_commands(cfg))[jax.random.categorical(k_nav, logits)]
     stand = u < c.stand_prob
     use_nav = switching | (u < c.stand_prob + c.nav_prob)
     cmd = jnp.where(use_nav, nav, uniform)
