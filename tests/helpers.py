@@ -76,3 +76,24 @@ def two_episodes(g: GoalHouse, starts: np.ndarray, ids: np.ndarray):  # noqa: AN
         fields=jnp.stack([jnp.stack([g.field] * nav.MAX_SUBTASKS)] * 2),
         n_subtasks=jnp.ones(2, jnp.int32), start=jnp.asarray(starts), ids=jnp.asarray(ids),
         lang_mask=jnp.asarray(ids > 0))
+
+
+def shared_dataset(tmp_path_factory, name: str, cfg, policy: PolicyParams) -> str:  # noqa: ANN001
+    """The dataset ``cfg`` generated once per test session and shared by every xdist worker
+    (generation is deterministic per config): the first caller generates it under a file lock
+    in the session's common base folder, later callers (in any worker) reuse it read-only."""
+    import fcntl
+    import os
+
+    from vln_jax.data import generate as G
+
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # <basetemp>/popen-gwN -> <basetemp>, common to the workers
+    out, done = os.path.join(base, f"shared_{name}"), os.path.join(base, f"shared_{name}.done")
+    with open(os.path.join(base, f"shared_{name}.lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not os.path.exists(done):
+            G.generate(cfg, out, policy, progress=False, log=lambda *_: None)
+            open(done, "w").close()
+    return out

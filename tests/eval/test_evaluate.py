@@ -26,6 +26,8 @@ from vln_jax.train import checkpoint, optim
 from vln_jax.train.config import OptimConfig
 from vln_jax.train.loop import vocab_fingerprint
 
+from tests.helpers import shared_dataset
+
 CFG = G.DatasetConfig(
     episodes=4, batch=2, chunk=4, houses=2, scene=SceneConfig(min_rooms=3, max_rooms=4),
     task=TaskConfig(min_distance=0.0, max_distance=0.9),
@@ -35,9 +37,8 @@ CFG = G.DatasetConfig(
 
 
 def make_dataset(tmp_path_factory) -> str:
-    out = str(tmp_path_factory.mktemp("evaldata"))
-    G.generate(CFG, out, G.standing_policy(), progress=False, log=lambda *_: None)
-    return out
+    """The tiny dataset above, generated once per session (shared with test_evaluate_navigator.py)."""
+    return shared_dataset(tmp_path_factory, "evaldata", CFG, G.standing_policy())
 
 
 @pytest.fixture(scope="module")

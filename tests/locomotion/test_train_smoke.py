@@ -36,11 +36,14 @@ def test_smoke_training_writes_artefacts(tmp_path):
     assert a.shape == (12,) and np.all(np.abs(np.asarray(a)) <= 1.0)
     assert isinstance(preset("paper"), LocomotionTrainConfig)
 
-    # resume: a second run continues from train_state.npz and counts steps on
+    # resume: a second run continues from train_state.npz and counts steps on (on flat floor with
+    # one proxy box: the resume path does not depend on the houses, and the smaller MJX graph
+    # halves this run's trace + compile on CPU)
     state = os.path.join(out, "train_state.npz")
     assert os.path.getsize(state) > 0
     out2 = str(tmp_path / "resumed")
-    assert main(["--out", out2, "--preset", "smoke", "--no-progress", "--resume-from", state]) == 0
+    assert main(["--out", out2, "--preset", "smoke", "--no-progress", "--resume-from", state,
+                 "--env.num_houses", "0", "--env.physics.n_proxies", "1"]) == 0
     rows2 = [json.loads(line) for line in open(os.path.join(out2, "log.jsonl"))]
     assert rows2[0]["steps"] == 0 and rows2[0]["steps_total"] == meta["env_steps"]
     assert P.load_policy(os.path.join(out2, "policy.npz"))[1]["env_steps"] >= 2 * 320

@@ -897,7 +897,17 @@ class Generator:
             eps.append(S.Episode(first_index + j, fields, steps, meta, images))
             texts.append([meta["instruction"], *meta["sub_instructions"]])
         self._tokenize(eps, texts)
+        failed = ~success
+        fell = failed & np.asarray(oc.fell)
+        timeout = failed & ~fell & (np.asarray(oc.control_steps) >= cfg.nav.max_control_steps)
+        first_missed = np.argmax(~np.asarray(oc.subtask_success), axis=1)  # [Q] first subtask not reached
+        ne = np.asarray(oc.subtask_ne)[np.arange(len(success)), first_missed]  # [Q] its distance left, m
         stats = {"attempts": len(atts), "successes": int(np.sum(success)), "kept": len(eps),
+                 # why the failed attempts failed: fell, ran out of control steps, or ended otherwise
+                 # (long-horizon: a stop too far from the target)
+                 "failures": {"fell": int(np.sum(fell)), "timeout": int(np.sum(timeout)),
+                              "other": int(np.sum(failed & ~fell & ~timeout))},
+                 "failed_ne_m": [round(float(x), 2) for x in ne[failed]],
                  "iterations": int(host.iterations),
                  "utilisation": float(host.busy) / max(1, int(host.iterations) * cfg.slots),
                  "device_get_s": t_get, "host_s": time.perf_counter() - t0}

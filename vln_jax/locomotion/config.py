@@ -194,9 +194,6 @@ class LocomotionConfig:
         _check_int(self, "house_seed", 0)
         _check_int(self, "starts_per_house", 1, 1_000_000)
         _check_float(self, "flat_prob", 0.0, 1.0)
-        if self.num_houses == 0 and self.flat_prob != 1.0:
-            # flat floor only: the env forces flat_prob = 1 when there are no houses
-            pass
         _check_float(self, "flat_spawn_radius", 0.0, 100.0)
         _check_float(self, "min_height", 0.0, 0.5)
         _check_float(self, "max_tilt_deg", 1.0, 180.0)
