@@ -72,7 +72,9 @@ def episode_tables(pool, cfg, batch: int, max_len: int):  # noqa: ANN001, ANN201
                     jnp.asarray(arr.start), jnp.asarray(ids), jnp.asarray(mask))
 
 
-def run_batch(args, cfg, pool, policy, ncfg, params, batch: int) -> dict:  # noqa: ANN001
+def run_batch(args, cfg, pool, policy, ncfg, params, batch: int, partial=None) -> dict:  # noqa: ANN001
+    """One row; ``partial(row)`` is called with the whole-rollout numbers before the parts are
+    compiled (a run cut by a time limit then still has them)."""
     from vln_jax.data.generate import _strip
     from vln_jax.eval import closed_loop as cl
     from vln_jax.eval import episodes as E
@@ -95,6 +97,9 @@ def run_batch(args, cfg, pool, policy, ncfg, params, batch: int) -> dict:  # noq
     row["whole_s"] = t["min_s"]
     row["whole_compile_s"] = t["first_call_s"] - t["min_s"]
     row["s_per_decision"] = t["min_s"] / args.decisions
+    if partial is not None:
+        partial({**row, "status": "partial (whole rollout only)",
+                 "episodes_per_s_without_language": batch / (row["s_per_decision"] * budget)})
 
     ep = E.gather(tb, idx)
     states = jax.jit(jax.vmap(lambda e: nav.reset(env, e.scene, e.fields, e.n_subtasks, e.start)))(ep)
@@ -163,15 +168,19 @@ def main(argv: list[str] | None = None) -> dict:
             "physics_s", "render_s", "language_s", "model_frac", "physics_frac", "render_frac", "overhead_frac",
             "whole_compile_s", "peak_gib"]
     payload: dict = {}
+    def save(rows: list[dict]) -> dict:
+        doc = {"config": C.to_dict(cfg), "navigator": dataclasses.asdict(ncfg), "args": vars(args),
+               "overrides": rest, "policy_sha256": sha, "house_pool_s": pool_s, "rows": rows}
+        write_result("eval", doc, args.out)
+        return doc
+
     for b in batches:
         try:
-            rows.append(run_batch(args, cfg, pool, policy, ncfg, params, b))
+            rows.append(run_batch(args, cfg, pool, policy, ncfg, params, b, partial=lambda r: save([*rows, r])))
         except Exception as e:  # noqa: BLE001  (an OOM at one batch must not lose the other rows)
             rows.append({"batch": b, "res": args.res, "status": "error", "error": repr(e)[:2000]})
         print_table(rows, cols, "closed-loop evaluation (navigator in the loop)")
-        payload = {"config": C.to_dict(cfg), "navigator": dataclasses.asdict(ncfg), "args": vars(args),
-                   "overrides": rest, "policy_sha256": sha, "house_pool_s": pool_s, "rows": rows}
-        write_result("eval", payload, args.out)
+        payload = save(rows)
     return payload
 
 
