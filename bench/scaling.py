@@ -231,8 +231,7 @@ def child_train(args: argparse.Namespace, n: int) -> dict[str, Any]:
     from vln_jax.model import flops as flops_mod
     from vln_jax.model import navigator
     from vln_jax.model.navigator import preset
-    from vln_jax.train import parallel
-    from vln_jax.train import optim
+    from vln_jax.train import optim, parallel
     from vln_jax.train.config import OptimConfig
     from vln_jax.train.loop import train_step
 

@@ -14,6 +14,7 @@ import jax
 import pytest
 
 from experiments import evaluate as runner
+from tests.helpers import shared_dataset
 from vln_jax.config import CameraConfig, GeodesicConfig, SceneConfig
 from vln_jax.data import generate as G
 from vln_jax.data import shards as S
@@ -25,8 +26,6 @@ from vln_jax.nav.tasks import TaskConfig
 from vln_jax.train import checkpoint, optim
 from vln_jax.train.config import OptimConfig
 from vln_jax.train.loop import vocab_fingerprint
-
-from tests.helpers import shared_dataset
 
 CFG = G.DatasetConfig(
     episodes=4, batch=2, chunk=4, houses=2, scene=SceneConfig(min_rooms=3, max_rooms=4),

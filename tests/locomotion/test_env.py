@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vln_jax.locomotion import env as E
 from vln_jax.config import ConfigError
+from vln_jax.locomotion import env as E
 from vln_jax.locomotion.config import REWARD_TERMS, CommandConfig, LocomotionConfig, preset
 from vln_jax.world import physics
 

@@ -15,6 +15,7 @@ from vln_jax.nav.expert import (
     STOP,
     ExpertConfig,
     expert_action,
+    lookahead_point,
     path_pd_action,
     pd_action,
     resample_path,
@@ -81,6 +82,23 @@ def test_expert_replans_from_off_path_states_and_stops():
     near = jnp.array([2.5, 2.0, 0.3])
     assert int(expert_action(field, grid, near, yaw_q(math.pi / 2), CFG, GEO, with_stop=True)) == STOP
     assert int(expert_action(field, grid, near, yaw_q(math.pi / 2), CFG, GEO, with_stop=False)) == FORWARD
+
+
+def test_expert_steers_out_of_a_clearance_margin():
+    """Brushing the block's underside (y = 0.35: inside its 0.3 m margin, cell not free) while
+    facing +x: 1 m ahead along the path is (1.0, 0.15), 11 deg to the right (rate 0.031 <= 0.05:
+    forward, along the block); the recovery point 0.3 m along is ~34 deg right: turn right."""
+    grid, field = _corridor()
+    pos = jnp.array([0.0, 0.35, 0.3])
+    assert not np.isfinite(float(geodesic.geodesic_distance(field, grid.origin, pos[:2], GEO)))
+    out = lookahead_point(field, grid, pos[:2], CFG, GEO)
+    assert float(out[1]) < 0.2 and 0.15 < float(jnp.linalg.norm(out - pos[:2])) < 0.5, out
+    assert int(expert_action(field, grid, pos, yaw_q(0.0), CFG, GEO, with_stop=False)) == RIGHT
+    plain = ExpertConfig(recover_lookahead=0.0)
+    assert int(expert_action(field, grid, pos, yaw_q(0.0), plain, GEO, with_stop=False)) == FORWARD
+    free_pos = jnp.array([0.0, 0.0, 0.3])  # on a free cell nothing changes
+    np.testing.assert_array_equal(lookahead_point(field, grid, free_pos[:2], CFG, GEO),
+                                  lookahead_point(field, grid, free_pos[:2], plain, GEO))
 
 
 def test_expert_batched_equals_single():

@@ -390,3 +390,33 @@ def test_vmapped_distance_field_matches_single(method):
     for b in range(3):
         one = geo.distance_field(geo.Grid(frees[b], grids.origin[b]), goals[b], CFG, method=method)
         np.testing.assert_array_equal(np.asarray(batched[b]), np.asarray(one), err_msg=f"grid {b}")
+
+
+def test_robot_distance_inside_a_clearance_margin():
+    """A robot whose cell is not free (inside an obstacle's clearance margin) gets the nearest way
+    out: min over the finite cells within clearance + 2 cells of field + straight-line metres
+    (numpy over that window); on a free cell it is the field there; deep inside, inf."""
+    free = np.ones((G, G), bool)
+    free[30:45, :50] = False  # a band 1.5 m thick, with a way round it at y >= 5 m
+    grid = geo.Grid(jnp.asarray(free), jnp.zeros(2, jnp.float32))
+    goal = np.zeros((G, G), bool)
+    goal[5, 32] = True
+    field = np.asarray(geo.distance_field(grid, jnp.asarray(goal), CFG))
+    centers = (np.stack(np.meshgrid(np.arange(G), np.arange(G), indexing="ij"), -1) + 0.5) * CFG.cell_size
+    fin = np.isfinite(field)
+
+    r = 5  # ceil(0.3 m clearance / 0.1 m) + 2
+
+    def brute(xy):
+        own = np.floor(xy / CFG.cell_size).astype(int)
+        near = fin & np.all(np.abs(np.stack(np.meshgrid(np.arange(G), np.arange(G), indexing="ij"), -1) - own) <= r, -1)
+        return float(np.min(field[near] + np.linalg.norm(centers[near] - xy, axis=-1)))
+
+    dist = jax.jit(lambda xy: geo.robot_distance(jnp.asarray(field), grid.origin, xy, CFG))
+    for xy in ([3.12, 1.37], [3.27, 4.05], [4.42, 2.2]):  # 0.1-0.3 m into the band from either side
+        got = float(dist(jnp.asarray(xy, jnp.float32)))
+        assert got == pytest.approx(brute(np.asarray(xy)), rel=1e-5), xy
+    xy = np.array([1.23, 2.71])  # a free cell: the field there
+    assert float(dist(jnp.asarray(xy, jnp.float32))) == pytest.approx(float(field[12, 27]))
+    assert float(dist(jnp.asarray([3.75, 2.0], jnp.float32))) == math.inf  # 0.75 m deep: no way out near
+    assert float(dist(jnp.asarray([-1.0, 2.0], jnp.float32))) == math.inf  # off the grid

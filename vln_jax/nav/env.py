@@ -142,7 +142,7 @@ def step(env: NavEnv, state: NavState, action: jax.Array) -> NavState:
     xy = data.qpos[:2]
     moved = jnp.linalg.norm(xy - state.data.qpos[:2])
     field = state.fields[state.subtask]
-    dist = geodesic.geodesic_distance(field, state.grid_origin, xy, geo)
+    dist = geodesic.robot_distance(field, state.grid_origin, xy, geo)
     fell = (data.qpos[2] < cfg.fall_height) | (trunk_tilt_cos(data) < jnp.cos(jnp.deg2rad(cfg.fall_tilt_deg)))
     fell = (fell | ~jnp.all(jnp.isfinite(data.qpos))) & ~state.done
     steps = state.control_steps + jnp.where(frozen, 0, cfg.steps_per_action)
@@ -155,7 +155,7 @@ def step(env: NavEnv, state: NavState, action: jax.Array) -> NavState:
     sub_ne = state.subtask_ne.at[k].set(jnp.where(ended, dist, state.subtask_ne[k]))
     next_k = jnp.where(ended, jnp.minimum(k + 1, MAX_SUBTASKS - 1), k)
     last_subtask_ended = ended & (k + 1 >= state.n_subtasks)
-    next_field_dist = geodesic.geodesic_distance(state.fields[next_k], state.grid_origin, xy, geo)
+    next_field_dist = geodesic.robot_distance(state.fields[next_k], state.grid_origin, xy, geo)
     dist_now = jnp.where(ended & ~last_subtask_ended, next_field_dist, dist)
 
     if cfg.long_horizon:

@@ -9,6 +9,11 @@ would be 0.2 m, so the path is read at ``spacing``). The look-ahead point is mov
 frame with the trunk's full rotation matrix, yaw = atan2(y, x), rate = (0.5 / pi) * yaw, and
 |rate| <= 0.05 -> move forward, rate > 0.05 -> turn left, rate < -0.05 -> turn right.
 In long-horizon mode the expert says stop once the geodesic distance is below ``stop_distance``.
+
+One addition to the source work's rule: a robot inside an obstacle's clearance margin (its cell
+is not free: it brushed a wall, a door frame or furniture) aims ``recover_lookahead`` metres
+along the path from the nearest free cell instead of the full look-ahead, which steers it back
+into free space instead of along the obstacle (``recover_lookahead = 0`` turns this off).
 """
 
 from __future__ import annotations
@@ -38,6 +43,10 @@ class ExpertConfig:
     gain: float = 0.5 / 3.141592653589793  # rate = gain * yaw
     threshold: float = 0.05  # |rate| <= threshold -> forward
     stop_distance: float = 1.0  # metres (geodesic): stop in long-horizon mode
+    # a robot whose cell is inside an obstacle's clearance margin (not free; it brushed a wall or
+    # a door frame) steers to a point this many metres along the path from the nearest free
+    # cell, i.e. out of the margin, before the look-ahead takes over again (0: always look ahead)
+    recover_lookahead: float = 0.3
 
     def __post_init__(self) -> None:
         _check_int(self, "lookahead", 1, 100)
@@ -45,16 +54,28 @@ class ExpertConfig:
         _check_float(self, "gain", 0.0, 100.0, lo_open=True)
         _check_float(self, "threshold", 0.0, 10.0)
         _check_float(self, "stop_distance", 0.0, 10.0)
+        _check_float(self, "recover_lookahead", 0.0, 5.0)
+
+
+def _point_along(field: jax.Array, grid: geodesic.Grid, xy: jax.Array, metres: float,
+                 geo: GeodesicConfig) -> jax.Array:
+    """[2] world xy ``metres`` along the re-planned path from ``xy`` [2] (the goal cell itself
+    when it is nearer)."""
+    cells = max(2, int(round(metres / geo.cell_size)) + 1)
+    path = geodesic.shortest_path(field, grid, xy, dataclasses.replace(geo, max_path_len=cells))
+    last = jnp.maximum(jnp.sum(path.valid) - 1, 0)
+    return path.waypoints[last]
 
 
 def lookahead_point(field: jax.Array, grid: geodesic.Grid, xy: jax.Array, cfg: ExpertConfig,
                     geo: GeodesicConfig) -> jax.Array:
-    """[2] world xy ``lookahead * spacing`` metres along the re-planned path from ``xy`` [2]
-    (the goal cell itself when it is nearer)."""
-    cells = max(2, int(round(cfg.lookahead * cfg.spacing / geo.cell_size)) + 1)
-    path = geodesic.shortest_path(field, grid, xy, dataclasses.replace(geo, max_path_len=cells))
-    last = jnp.maximum(jnp.sum(path.valid) - 1, 0)
-    return path.waypoints[last]
+    """[2] world xy ``lookahead * spacing`` metres along the re-planned path from ``xy`` [2];
+    from inside a clearance margin (``xy``'s cell not free), ``recover_lookahead`` metres."""
+    ahead = _point_along(field, grid, xy, cfg.lookahead * cfg.spacing, geo)
+    if cfg.recover_lookahead <= 0.0:
+        return ahead
+    inside = ~jnp.isfinite(geodesic.geodesic_distance(field, grid.origin, xy, geo))
+    return jnp.where(inside, _point_along(field, grid, xy, cfg.recover_lookahead, geo), ahead)
 
 
 def pd_action(target_xy: jax.Array, trunk_pos: jax.Array, trunk_quat: jax.Array, cfg: ExpertConfig) -> jax.Array:
@@ -75,7 +96,7 @@ def expert_action(field: jax.Array, grid: geodesic.Grid, trunk_pos: jax.Array, t
     target = lookahead_point(field, grid, trunk_pos[:2], cfg, geo)
     act = pd_action(target, trunk_pos, trunk_quat, cfg)
     if with_stop:
-        d = geodesic.geodesic_distance(field, grid.origin, trunk_pos[:2], geo)
+        d = geodesic.robot_distance(field, grid.origin, trunk_pos[:2], geo)
         act = jnp.where(d < cfg.stop_distance, STOP, act)
     return act
 

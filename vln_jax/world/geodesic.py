@@ -8,6 +8,7 @@ fixed size (``GeodesicConfig.grid_size``), so every house gives the same shapes.
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -320,6 +321,27 @@ def geodesic_distance(
     """[] float32: ``field`` [G, G] at the cell containing ``xy`` [2] (``inf`` outside the grid)."""
     ij = world_to_cell(xy, origin, cfg)
     return jnp.where(in_grid(xy, origin, cfg), field[ij[0], ij[1]], jnp.inf)
+
+
+def robot_distance(field: jax.Array, origin: jax.Array, xy: jax.Array, cfg: GeodesicConfig) -> jax.Array:
+    """[] float32 geodesic metres from a robot at ``xy`` [2] to the goal set of ``field`` [G, G].
+
+    The field at the robot's cell when it is finite. A robot inside an obstacle's clearance
+    margin (cells that are not free, field ``inf``; a body brushing a wall or rounding a door
+    frame gets there) is given the nearest way out: the minimum over the cells within
+    ``clearance`` + 2 cells of ``field[c]`` + the straight-line metres from ``xy`` to c's centre.
+    ``inf`` when no finite cell is that near (or ``xy`` is off the grid)."""
+    own = geodesic_distance(field, origin, xy, cfg)
+    r = math.ceil(cfg.clearance / cfg.cell_size - 1e-6) + 2  # window half-width, cells
+    w = 2 * r + 1
+    ij = world_to_cell(xy, origin, cfg)  # [2]
+    padded = jnp.pad(field, r, constant_values=jnp.inf)  # [G + 2r, G + 2r]
+    patch = jax.lax.dynamic_slice(padded, (ij[0], ij[1]), (w, w))  # [w, w] cells ij - r .. ij + r
+    offs = jnp.arange(-r, r + 1, dtype=jnp.int32)
+    cells = jnp.stack(jnp.meshgrid(ij[0] + offs, ij[1] + offs, indexing="ij"), -1)  # [w, w, 2]
+    gap = jnp.linalg.norm(cell_to_world(cells, origin, cfg) - xy, axis=-1)  # [w, w] metres
+    near = jnp.min(patch + gap)
+    return jnp.where(jnp.isfinite(own), own, jnp.where(in_grid(xy, origin, cfg), near, jnp.inf))
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
