@@ -72,7 +72,7 @@ def test_generates_the_requested_episodes(full):
     assert not errors and [e.index for e in eps] == list(range(6))
     # the run log gives, per chunk, why the failed attempts failed
     for row in map(json.loads, open(os.path.join(out, "run_log.jsonl"))):
-        assert sum(row["failures"].values()) == row["attempts"] - row["successes"] == len(row["failed_ne_m"])
+        assert sum(row["failures"].values()) == row["attempts"] - row["successes"] == len(row["failed_distance_left_m"])
     assert len({int(e.fields["attempt"]) for e in eps}) == 6
     for e in eps:
         t = e.num_actions

@@ -900,14 +900,14 @@ class Generator:
         failed = ~success
         fell = failed & np.asarray(oc.fell)
         timeout = failed & ~fell & (np.asarray(oc.control_steps) >= cfg.nav.max_control_steps)
-        first_missed = np.argmax(~np.asarray(oc.subtask_success), axis=1)  # [Q] first subtask not reached
-        ne = np.asarray(oc.subtask_ne)[np.arange(len(success)), first_missed]  # [Q] its distance left, m
+        # [Q] geodesic metres left at the attempt's last observation (to its current subtask's goal)
+        ne = np.asarray(rec.geodesic)[np.arange(len(success)), np.asarray(oc.n_actions)]
         stats = {"attempts": len(atts), "successes": int(np.sum(success)), "kept": len(eps),
                  # why the failed attempts failed: fell, ran out of control steps, or ended otherwise
                  # (long-horizon: a stop too far from the target)
                  "failures": {"fell": int(np.sum(fell)), "timeout": int(np.sum(timeout)),
                               "other": int(np.sum(failed & ~fell & ~timeout))},
-                 "failed_ne_m": [round(float(x), 2) for x in ne[failed]],
+                 "failed_distance_left_m": [round(float(x), 2) for x in ne[failed]],
                  "iterations": int(host.iterations),
                  "utilisation": float(host.busy) / max(1, int(host.iterations) * cfg.slots),
                  "device_get_s": t_get, "host_s": time.perf_counter() - t0}
