@@ -57,25 +57,25 @@ class ExpertConfig:
         _check_float(self, "recover_lookahead", 0.0, 5.0)
 
 
-def _point_along(field: jax.Array, grid: geodesic.Grid, xy: jax.Array, metres: float,
-                 geo: GeodesicConfig) -> jax.Array:
-    """[2] world xy ``metres`` along the re-planned path from ``xy`` [2] (the goal cell itself
-    when it is nearer)."""
-    cells = max(2, int(round(metres / geo.cell_size)) + 1)
-    path = geodesic.shortest_path(field, grid, xy, dataclasses.replace(geo, max_path_len=cells))
-    last = jnp.maximum(jnp.sum(path.valid) - 1, 0)
-    return path.waypoints[last]
+def _cells(metres: float, geo: GeodesicConfig) -> int:
+    """Path points covering ``metres`` of path from the start cell (at least 2)."""
+    return max(2, int(round(metres / geo.cell_size)) + 1)
 
 
 def lookahead_point(field: jax.Array, grid: geodesic.Grid, xy: jax.Array, cfg: ExpertConfig,
                     geo: GeodesicConfig) -> jax.Array:
-    """[2] world xy ``lookahead * spacing`` metres along the re-planned path from ``xy`` [2];
-    from inside a clearance margin (``xy``'s cell not free), ``recover_lookahead`` metres."""
-    ahead = _point_along(field, grid, xy, cfg.lookahead * cfg.spacing, geo)
-    if cfg.recover_lookahead <= 0.0:
-        return ahead
+    """[2] world xy ``lookahead * spacing`` metres along the re-planned path from ``xy`` [2] (the
+    goal cell itself when it is nearer); from inside a clearance margin (``xy``'s cell not free),
+    ``recover_lookahead`` metres. Both points come from one planned path (steepest descent from
+    the same start, so the shorter is a prefix of the longer)."""
+    ahead = _cells(cfg.lookahead * cfg.spacing, geo)
+    recover = _cells(cfg.recover_lookahead, geo) if cfg.recover_lookahead > 0.0 else ahead
+    path = geodesic.shortest_path(field, grid, xy, dataclasses.replace(geo, max_path_len=max(ahead, recover)))
+    last = jnp.maximum(jnp.sum(path.valid) - 1, 0)  # the goal cell when the path reaches it
+    if recover == ahead:
+        return path.waypoints[jnp.minimum(ahead - 1, last)]
     inside = ~jnp.isfinite(geodesic.geodesic_distance(field, grid.origin, xy, geo))
-    return jnp.where(inside, _point_along(field, grid, xy, cfg.recover_lookahead, geo), ahead)
+    return path.waypoints[jnp.minimum(jnp.where(inside, recover, ahead) - 1, last)]
 
 
 def pd_action(target_xy: jax.Array, trunk_pos: jax.Array, trunk_quat: jax.Array, cfg: ExpertConfig) -> jax.Array:
