@@ -16,3 +16,42 @@ import jax  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+# VLN_TEST_PROFILE=<file.jsonl>: one line per test phase with its wall time and the seconds JAX
+# spent tracing and compiling in it (to find what makes the suite slow; tools/suite_profile.py
+# sums them per file).
+_profile = os.environ.get("VLN_TEST_PROFILE")
+if _profile:
+    import collections
+    import json
+    import time
+
+    import pytest
+    from jax import monitoring
+
+    _jax_s: collections.Counter = collections.Counter()
+    monitoring.register_event_duration_secs_listener(lambda event, s, **_: _jax_s.update({event: s}))
+
+    def _phase(item, when):  # noqa: ANN001, ANN202
+        before, t0 = dict(_jax_s), time.time()
+        yield
+        row = {"test": item.nodeid, "phase": when, "wall_s": round(time.time() - t0, 2)}
+        for key, name in (("compile_s", "backend_compile"), ("trace_s", "jaxpr_trace"),
+                          ("lower_s", "jaxpr_to_mlir_module")):
+            row[key] = round(_jax_s[f"/jax/core/compile/{name}_duration"]
+                             - before.get(f"/jax/core/compile/{name}_duration", 0.0), 2)
+        with open(_profile, "a") as f:
+            f.write(json.dumps(row) + "\n")
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_setup(item):  # noqa: ANN001, ANN201
+        yield from _phase(item, "setup")
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_call(item):  # noqa: ANN001, ANN201
+        yield from _phase(item, "call")
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_teardown(item):  # noqa: ANN001, ANN201
+        yield from _phase(item, "teardown")

@@ -97,3 +97,26 @@ def shared_dataset(tmp_path_factory, name: str, cfg, policy: PolicyParams) -> st
             G.generate(cfg, out, policy, progress=False, log=lambda *_: None)
             open(done, "w").close()
     return out
+
+
+def lh_dataset_config():  # noqa: ANN201
+    """The tiny long-horizon dataset of tests/data/test_generate_lh.py, test_evaluate_lh.py and
+    test_native_train_lh.py (3 episodes, 2 envs, 16x16 camera, standing policy): success and stop
+    distances are raised to 10 m so the standing expert ends every subtask at once with a stop."""
+    from vln_jax.config import CameraConfig, SceneConfig
+    from vln_jax.data import generate as G
+    from vln_jax.nav.env import NavConfig
+    from vln_jax.nav.expert import ExpertConfig
+    from vln_jax.nav.tasks import TaskConfig
+
+    return G.DatasetConfig(
+        episodes=3, batch=2, chunk=4, houses=2, scene=SceneConfig(min_rooms=3, max_rooms=4),
+        task=TaskConfig(task="long_horizon", min_distance=0.0, max_distance=8.0),
+        nav=NavConfig(camera=CameraConfig(width=16, height=16), geodesic=GeodesicConfig(grid_size=128),
+                      max_control_steps=40, success_distance=10.0),
+        expert=ExpertConfig(stop_distance=10.0), policy_sha256="standing")
+
+
+def shared_lh_dataset(tmp_path_factory) -> str:  # noqa: ANN001
+    """``lh_dataset_config()`` generated once per test session (see ``shared_dataset``)."""
+    return shared_dataset(tmp_path_factory, "lh", lh_dataset_config(), standing_policy())

@@ -9,28 +9,21 @@ import os
 import numpy as np
 import pytest
 
-from vln_jax.config import CameraConfig, ConfigError, GeodesicConfig, SceneConfig
+from tests.helpers import lh_dataset_config, shared_lh_dataset
+from vln_jax.config import ConfigError
 from vln_jax.data import exports as X
-from vln_jax.data import generate as G
 from vln_jax.data import shards as S
 from vln_jax.data import stats as ST
 from vln_jax.data import vlnce
-from vln_jax.nav.env import NavConfig
-from vln_jax.nav.expert import STOP, ExpertConfig
-from vln_jax.nav.tasks import TaskConfig
+from vln_jax.nav.expert import STOP
 
-CFG = G.DatasetConfig(
-    episodes=3, batch=2, chunk=4, houses=2, scene=SceneConfig(min_rooms=3, max_rooms=4),
-    task=TaskConfig(task="long_horizon", min_distance=0.0, max_distance=8.0),
-    nav=NavConfig(camera=CameraConfig(width=16, height=16), geodesic=GeodesicConfig(grid_size=128),
-                  max_control_steps=40, success_distance=10.0),
-    expert=ExpertConfig(stop_distance=10.0))
+CFG = lh_dataset_config()
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("lh"))
-    m = G.generate(CFG, out, G.standing_policy(), progress=False, log=lambda *_: None)
+    out = shared_lh_dataset(tmp_path_factory)
+    m = S.load_manifest(out)
     eps, errors = S.load_dataset(out)
     assert not errors
     return out, m, eps

@@ -10,26 +10,15 @@ import pytest
 
 from experiments import evaluate as runner
 from tests.eval.test_evaluate import make_run, run
-from vln_jax.config import CameraConfig, GeodesicConfig, SceneConfig
-from vln_jax.data import generate as G
+from tests.helpers import lh_dataset_config, shared_lh_dataset
 from vln_jax.eval import report as R
-from vln_jax.nav.env import NavConfig
-from vln_jax.nav.expert import ExpertConfig
-from vln_jax.nav.tasks import TaskConfig
 
-CFG = G.DatasetConfig(
-    episodes=3, batch=2, chunk=4, houses=2, scene=SceneConfig(min_rooms=3, max_rooms=4),
-    task=TaskConfig(task="long_horizon", min_distance=0.0, max_distance=8.0),
-    nav=NavConfig(camera=CameraConfig(width=16, height=16), geodesic=GeodesicConfig(grid_size=128),
-                  max_control_steps=40, success_distance=10.0),
-    expert=ExpertConfig(stop_distance=10.0), policy_sha256="standing")
+CFG = lh_dataset_config()
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("lh"))
-    G.generate(CFG, out, G.standing_policy(), progress=False, log=lambda *_: None)
-    return out
+    return shared_lh_dataset(tmp_path_factory)
 
 
 def test_long_horizon_oracle_both_mounts(data, tmp_path):

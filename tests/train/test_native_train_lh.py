@@ -8,27 +8,18 @@ import os
 import numpy as np
 import pytest
 
-from vln_jax.config import CameraConfig, GeodesicConfig, SceneConfig
-from vln_jax.data import generate as G
+from tests.helpers import lh_dataset_config, shared_lh_dataset
 from vln_jax.data import shards as S
 from vln_jax.model.navigator import preset
-from vln_jax.nav.env import NavConfig
-from vln_jax.nav.expert import STOP, ExpertConfig
-from vln_jax.nav.tasks import TaskConfig
+from vln_jax.nav.expert import STOP
 from vln_jax.train import loop
 
-DCFG = G.DatasetConfig(
-    episodes=3, batch=2, chunk=4, houses=2, scene=SceneConfig(min_rooms=3, max_rooms=4),
-    task=TaskConfig(task="long_horizon", min_distance=0.0, max_distance=8.0),
-    nav=NavConfig(camera=CameraConfig(width=16, height=16), geodesic=GeodesicConfig(grid_size=128),
-                  max_control_steps=40, success_distance=10.0),
-    expert=ExpertConfig(stop_distance=10.0))
+DCFG = lh_dataset_config()
 
 
 @pytest.fixture(scope="module")
 def lh(tmp_path_factory):
-    root = str(tmp_path_factory.mktemp("lh"))
-    G.generate(DCFG, root, G.standing_policy(), progress=False, log=lambda *_: None)
+    root = shared_lh_dataset(tmp_path_factory)
     eps, errors = S.load_dataset(root, images=False)
     assert not errors and all(set(e.actions.tolist()) == {STOP} for e in eps)
     return root, eps
