@@ -31,12 +31,22 @@ if _profile:
     from jax import monitoring
 
     _jax_s: collections.Counter = collections.Counter()
-    monitoring.register_event_duration_secs_listener(lambda event, s, **_: _jax_s.update({event: s}))
+    _compiles: list = []  # [fun_name, seconds] of each backend compile >= 1 s (cache misses)
+
+    def _on_duration(event, s, fun_name=None, **_):  # noqa: ANN001, ANN202
+        _jax_s.update({event: s})
+        if event == "/jax/core/compile/backend_compile_duration" and s >= 1.0:
+            _compiles.append([str(fun_name), round(s, 1)])
+
+    monitoring.register_event_duration_secs_listener(_on_duration)
+    monitoring.register_event_listener(
+        lambda event, **_: _jax_s.update({"hits": 1}) if event == "/jax/compilation_cache/cache_hits" else None)
 
     def _phase(item, when):  # noqa: ANN001, ANN202
-        before, t0 = dict(_jax_s), time.time()
+        before, t0, n0 = dict(_jax_s), time.time(), len(_compiles)
         yield
-        row = {"test": item.nodeid, "phase": when, "wall_s": round(time.time() - t0, 2)}
+        row = {"test": item.nodeid, "phase": when, "wall_s": round(time.time() - t0, 2),
+               "cache_hits": _jax_s["hits"] - before.get("hits", 0), "compiles": _compiles[n0:]}
         for key, name in (("compile_s", "backend_compile"), ("trace_s", "jaxpr_trace"),
                           ("lower_s", "jaxpr_to_mlir_module")):
             row[key] = round(_jax_s[f"/jax/core/compile/{name}_duration"]

@@ -12,18 +12,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from vln_jax.config import GeodesicConfig
+from vln_jax.data.generate import standing_policy  # noqa: F401  (all-zero weights: the robot stands)
 from vln_jax.locomotion.policy import PolicyParams
 from vln_jax.world import geodesic
 from vln_jax.world.scene import House, generate_house
 from vln_jax.world.scene_arrays import SceneArrays
 
 GEO = GeodesicConfig()
-
-
-def standing_policy() -> PolicyParams:
-    """All-zero weights: the joint targets are the home pose (the robot stands)."""
-    z = lambda *s: jnp.zeros(s, jnp.float32)
-    return PolicyParams(z(45), jnp.ones(45, jnp.float32), (z(45, 8), z(8, 24)), (z(8), z(24)))
 
 
 class GoalHouse(NamedTuple):
@@ -97,6 +92,28 @@ def shared_dataset(tmp_path_factory, name: str, cfg, policy: PolicyParams) -> st
             G.generate(cfg, out, policy, progress=False, log=lambda *_: None)
             open(done, "w").close()
     return out
+
+
+def r2r_dataset_config():  # noqa: ANN201
+    """The tiny R2R dataset of tests/data/test_generate.py, test_evaluate.py and
+    test_evaluate_navigator.py (6 episodes, 2 envs, 4 attempts per chunk, 16x16 camera, frames
+    stored, standing policy): every task starts within the success distance."""
+    from vln_jax.config import CameraConfig, SceneConfig
+    from vln_jax.data import generate as G
+    from vln_jax.nav.env import NavConfig
+    from vln_jax.nav.tasks import TaskConfig
+
+    return G.DatasetConfig(
+        episodes=6, batch=2, chunk=4, houses=2, store_images=True, scene=SceneConfig(min_rooms=3, max_rooms=4),
+        task=TaskConfig(min_distance=0.0, max_distance=0.9),
+        nav=NavConfig(camera=CameraConfig(width=16, height=16), geodesic=GeodesicConfig(grid_size=128),
+                      max_control_steps=40),
+        policy_sha256="standing")
+
+
+def shared_r2r_dataset(tmp_path_factory) -> str:  # noqa: ANN001
+    """``r2r_dataset_config()`` generated once per test session (see ``shared_dataset``)."""
+    return shared_dataset(tmp_path_factory, "r2r", r2r_dataset_config(), standing_policy())
 
 
 def lh_dataset_config():  # noqa: ANN201

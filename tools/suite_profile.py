@@ -1,27 +1,47 @@
 """Sums a ``VLN_TEST_PROFILE`` log (tests/conftest.py) per test file: wall seconds and the part
-JAX spent tracing / lowering / compiling, slowest first. Usage:
-    VLN_TEST_PROFILE=/tmp/prof.jsonl make test; python tools/suite_profile.py /tmp/prof.jsonl"""
+JAX spent tracing / lowering / compiling, slowest first; with ``--functions``, also the jitted
+functions that were compiled (persistent-cache misses of 1 s or more) per file, and the names
+compiled in more than one file (candidates for sharing one configuration). Usage:
+    VLN_TEST_PROFILE=/tmp/prof.jsonl make test; python tools/suite_profile.py /tmp/prof.jsonl [--functions]"""
 
 import collections
 import json
 import sys
 
 
-def main(path: str, top: int = 40) -> None:
+def main(path: str, functions: bool = False, top: int = 40) -> None:
     tot: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    comp: dict[str, list] = collections.defaultdict(list)
     for line in open(path):
         r = json.loads(line)
-        f = tot[r["test"].split("::")[0]]
-        for k in ("wall_s", "compile_s", "trace_s", "lower_s"):
-            f[k] += r[k]
+        name = r["test"].split("::")[0]
+        f = tot[name]
+        for k in ("wall_s", "compile_s", "trace_s", "lower_s", "cache_hits"):
+            f[k] += r.get(k, 0)
+        comp[name] += r.get("compiles", [])
     rows = sorted(tot.items(), key=lambda kv: -kv[1]["wall_s"])
-    print(f"{'file':60s} {'wall_s':>8s} {'compile':>8s} {'trace':>8s} {'lower':>8s}")
+    print(f"{'file':56s} {'wall_s':>8s} {'compile':>8s} {'trace':>8s} {'lower':>8s} {'hits':>5s}")
     for name, c in rows[:top]:
-        print(f"{name:60s} {c['wall_s']:8.1f} {c['compile_s']:8.1f} {c['trace_s']:8.1f} {c['lower_s']:8.1f}")
+        print(f"{name:56s} {c['wall_s']:8.1f} {c['compile_s']:8.1f} {c['trace_s']:8.1f} {c['lower_s']:8.1f} "
+              f"{c['cache_hits']:5d}")
     s = sum((c for c in tot.values()), collections.Counter())
-    print(f"{'all ' + str(len(tot)) + ' files':60s} {s['wall_s']:8.1f} {s['compile_s']:8.1f} {s['trace_s']:8.1f} "
-          f"{s['lower_s']:8.1f}")
+    print(f"{'all ' + str(len(tot)) + ' files':56s} {s['wall_s']:8.1f} {s['compile_s']:8.1f} {s['trace_s']:8.1f} "
+          f"{s['lower_s']:8.1f} {s['cache_hits']:5d}")
+    if not functions:
+        return
+    where: dict[str, set] = collections.defaultdict(set)
+    for name, _ in rows[:top]:
+        fs = sorted(comp[name], key=lambda x: -x[1])
+        if fs:
+            print(f"\n{name}: " + ", ".join(f"{fn} {s:.0f}s" for fn, s in fs[:10]))
+        for fn, _ in fs:
+            where[fn].add(name)
+    shared = {fn: ws for fn, ws in where.items() if len(ws) > 1}
+    if shared:
+        print("\ncompiled in more than one file:")
+        for fn, ws in sorted(shared.items(), key=lambda kv: -len(kv[1])):
+            print(f"  {fn}: {len(ws)} files")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    main(sys.argv[1], functions="--functions" in sys.argv[2:])

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from experiments import generate_dataset as runner
-from vln_jax.config import CameraConfig, ConfigError, GeodesicConfig, SceneConfig
+from tests import helpers
+from vln_jax.config import ConfigError
 from vln_jax.data import generate as G
 from vln_jax.data import go2_matterport as g2
 from vln_jax.data import rerender, vlnce
@@ -22,17 +23,14 @@ from vln_jax.data import shards as S
 from vln_jax.data import stats as ST
 from vln_jax.locomotion.policy import save_policy
 from vln_jax.nav import instructions as I
-from vln_jax.nav.env import NavConfig
 from vln_jax.nav.splitting import Segment
 from vln_jax.nav.tasks import TaskConfig
 from vln_jax.world import camera
 from vln_jax.world.scene import generate_house
 
-SCENE = SceneConfig(min_rooms=3, max_rooms=4)
-NAV = NavConfig(camera=CameraConfig(width=16, height=16), geodesic=GeodesicConfig(grid_size=128),
-                max_control_steps=40)
-CFG = G.DatasetConfig(episodes=6, batch=2, chunk=4, houses=2, store_images=True, scene=SCENE,
-                      task=TaskConfig(min_distance=0.0, max_distance=0.9), nav=NAV)
+# the tiny dataset shared with the evaluation tests (tests/helpers.py): 6 episodes, 16x16 frames
+# stored, 3-4 room houses, tasks within the success distance
+CFG = helpers.r2r_dataset_config()
 # the same dataset through the runner's flags
 FLAGS = ["--episodes", "6", "--batch", "2", "--chunk", "4", "--houses", "2", "--store-images", "--preset", "small",
          "--scene.max_rooms", "4", "--nav.camera.width", "16", "--nav.camera.height", "16",
@@ -51,10 +49,9 @@ def pool():
 
 
 @pytest.fixture(scope="module")
-def full(tmp_path_factory, pool):
-    out = str(tmp_path_factory.mktemp("full"))
-    m = G.generate(CFG, out, POLICY, progress=False, pool=pool, log=quiet)
-    return out, m
+def full(tmp_path_factory):
+    out = helpers.shared_r2r_dataset(tmp_path_factory)  # generated once per session, read-only here
+    return out, S.load_manifest(out)
 
 
 def _bytes(root):
@@ -84,7 +81,7 @@ def test_generates_the_requested_episodes(full):
         np.testing.assert_allclose(np.asarray(cq), e.steps["camera_quat"], atol=1e-6)
         # observation 0 is the start: the sampled task's geodesic distance
         assert e.steps["geodesic"][0] == pytest.approx(float(e.fields["gt_distances"][0]), abs=1e-6)
-        assert e.steps["geodesic"][-1] < NAV.success_distance
+        assert e.steps["geodesic"][-1] < CFG.nav.success_distance
         # depth statistics recorded at generation are those of the frames
         d = e.images["depth"]
         np.testing.assert_allclose(e.steps["depth_stats"][:, 0], d.min(axis=(1, 2)))
@@ -157,7 +154,7 @@ def test_stats_report(full):
     assert st["episodes"] == 6 and st["expert_success_rate"] == m.successes / m.attempts
     frac = sum(v["fraction"] for v in st["action_distribution"].values())
     assert frac == pytest.approx(1.0)
-    assert 0 < st["depth"]["min"] <= st["depth"]["mean"] <= st["depth"]["max"] <= NAV.camera.max_depth
+    assert 0 < st["depth"]["min"] <= st["depth"]["mean"] <= st["depth"]["max"] <= CFG.nav.camera.max_depth
     assert st["depth"]["std"] > 0 and st["episode_length"]["mean"] >= 1
 
 

@@ -40,22 +40,22 @@ def oracle_run(setup):
 
 def test_baselines_run_and_record(setup, oracle_run):
     env, eps, _ = setup
-    # (the random agent runs end to end in tests/eval/test_evaluate.py)
-    for agent in (cl.forward_agent(), cl.oracle_agent(env.cfg)):
-        if agent.name == "oracle":
-            s0, s_t, recs = oracle_run
-        else:
-            s0, s_t, recs = cl.make_rollout(env, agent)(None, eps, jax.random.key(0))
-        assert recs.action.shape == (2, T)
-        assert recs.probs.shape == (2, T, 4)
-        a = np.asarray(recs.action)
-        assert np.all(a != expert.STOP), "3-action mode never stops"
-        if agent.name == "forward":
-            assert np.all(a == expert.FORWARD)
-        assert np.all(np.asarray(s_t.control_steps) == 20 * T)
-        assert np.all(np.asarray(s_t.done)), "the step budget ends the episode"
-        res = cl.episode_results(s0, s_t, recs, np.ones(2))
-        assert res[0]["dist"].shape == (T + 1,) and res[0]["valid"].all()
+    # one rollout per agent costs a compile of the whole loop (~40 s on CPU): the oracle runs
+    # here, the random agent end to end in tests/eval/test_evaluate.py; the forward agent's
+    # decision is checked on the oracle run's start state
+    s0, s_t, recs = oracle_run
+    assert recs.action.shape == (2, T)
+    assert recs.probs.shape == (2, T, 4)
+    a = np.asarray(recs.action)
+    assert np.all(a != expert.STOP), "3-action mode never stops"
+    assert np.all(np.asarray(s_t.control_steps) == 20 * T)
+    assert np.all(np.asarray(s_t.done)), "the step budget ends the episode"
+    res = cl.episode_results(s0, s_t, recs, np.ones(2))
+    assert res[0]["dist"].shape == (T + 1,) and res[0]["valid"].all()
+    fwd = cl.forward_agent()
+    s_one = jax.tree.map(lambda x: x[0], s0)
+    _, probs, _ = fwd.act(None, fwd.init(None, eps), s_one, jax.random.key(0))
+    assert int(np.argmax(np.asarray(probs))) == expert.FORWARD and float(np.max(probs)) == 1.0
 
 
 def test_oracle_matches_expert_action_at_start(setup, oracle_run):

@@ -1,5 +1,5 @@
 """``python -m experiments.evaluate`` end to end on a tiny R2R dataset (CPU: 16x16 camera, 3-4 room
-houses, 4 episodes, 2 decisions, standing locomotion policy, so every task starts within the
+houses, 4 of its 6 episodes, 2 decisions, standing locomotion policy, so every task starts within the
 success distance) with the oracle and the random agent: the report files exist, the metrics
 are finite, the oracle's SR >= the random agent's. The bad-input errors come before any rollout
 (nothing is written to --out). The navigator checkpoint: test_evaluate_navigator.py."""
@@ -14,30 +14,23 @@ import jax
 import pytest
 
 from experiments import evaluate as runner
-from tests.helpers import shared_dataset
-from vln_jax.config import CameraConfig, GeodesicConfig, SceneConfig
+from tests import helpers
 from vln_jax.data import generate as G
 from vln_jax.data import shards as S
 from vln_jax.eval import report as R
 from vln_jax.model import navigator
 from vln_jax.model.tokenizer import Tokenizer
-from vln_jax.nav.env import NavConfig
-from vln_jax.nav.tasks import TaskConfig
 from vln_jax.train import checkpoint, optim
 from vln_jax.train.config import OptimConfig
 from vln_jax.train.loop import vocab_fingerprint
 
-CFG = G.DatasetConfig(
-    episodes=4, batch=2, chunk=4, houses=2, scene=SceneConfig(min_rooms=3, max_rooms=4),
-    task=TaskConfig(min_distance=0.0, max_distance=0.9),
-    nav=NavConfig(camera=CameraConfig(width=16, height=16), geodesic=GeodesicConfig(grid_size=128),
-                  max_control_steps=40),
-    policy_sha256="standing")
+CFG = helpers.r2r_dataset_config()  # the tiny dataset of tests/data/test_generate.py
 
 
 def make_dataset(tmp_path_factory) -> str:
-    """The tiny dataset above, generated once per session (shared with test_evaluate_navigator.py)."""
-    return shared_dataset(tmp_path_factory, "evaldata", CFG, G.standing_policy())
+    """That dataset, generated once per session (shared with test_generate.py and
+    test_evaluate_navigator.py)."""
+    return helpers.shared_r2r_dataset(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
