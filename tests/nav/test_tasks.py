@@ -27,6 +27,24 @@ def test_r2r_episodes_in_range_and_reachable(sampler):
         assert ep.goal_region == sampler.house.rooms[sampler.house.objects[ep.goal_object].room].name
 
 
+def _metres_to_nearest_blocked_cell(sampler, xy) -> float:
+    i, j = np.asarray(geodesic.world_to_cell(np.asarray(xy, np.float32), sampler.grid.origin, GEO))
+    blocked = np.argwhere(~sampler.free)
+    return float(np.min(np.hypot(*(blocked - [i, j]).T))) * GEO.cell_size
+
+
+def test_starts_leave_the_body_room_to_turn(sampler):
+    # the default start_clearance (0.5 m of free cells around the start, beyond the grid's 0.3 m
+    # clearance): the 0.7 m Go2 at any yaw touches nothing; with 0 some starts are that close
+    rng = np.random.default_rng(1)
+    starts = [sample_r2r(sampler, rng).start for _ in range(40)]
+    starts += [sample_long_horizon(sampler, rng).start for _ in range(10)]
+    assert min(_metres_to_nearest_blocked_cell(sampler, s[:2]) for s in starts) > 0.5
+    anywhere = Sampler(sampler.house, TaskConfig(start_clearance=0.0), GEO)
+    near = [_metres_to_nearest_blocked_cell(anywhere, sample_r2r(anywhere, rng).start[:2]) for _ in range(40)]
+    assert min(near) <= 0.5, "without the clearance the draw would reach free cells next to obstacles"
+
+
 def test_r2r_deterministic_per_rng(sampler):
     a = sample_r2r(sampler, np.random.default_rng(7))
     b = sample_r2r(sampler, np.random.default_rng(7))
@@ -62,3 +80,5 @@ def test_bad_task_config():
         TaskConfig(min_distance=5.0, max_distance=4.0)
     with pytest.raises(ConfigError, match="task.max_subtasks"):
         TaskConfig(min_subtasks=3, max_subtasks=2)
+    with pytest.raises(ConfigError, match=r"task.start_clearance=-1"):
+        TaskConfig(start_clearance=-1.0)

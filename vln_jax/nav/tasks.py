@@ -1,6 +1,7 @@
 """Task sampling on a procedural house: R2R-style episodes and LH-VLN long-horizon tasks.
 
-R2R-style: a start pose on reachable free floor, a goal object (its goal set: free cells within
+R2R-style: a start pose on reachable open floor (free within ``start_clearance`` all around, so
+the robot's body touches nothing at any yaw), a goal object (its goal set: free cells within
 ``goal_radius`` of its footprint), the start's geodesic distance to that set in
 [``min_distance``, ``max_distance``]. Long-horizon: the LH-VLN form, e.g. "take the bag in the
 bedroom to the desk in the office" = Move_to('bag_0'), Grab('bag'), Move_to('desk_4'),
@@ -33,6 +34,10 @@ class TaskConfig:
     max_subtasks: int = 4
     max_regions: int = 2  # distinct regions among a long-horizon task's targets
     attempts: int = 200  # random draws before giving up on a house
+    # metres of free floor all around a start cell (beyond the grid's clearance): the Go2 is
+    # ~0.7 m long and starts at a random yaw, so a start on any free cell can put its body into
+    # furniture, where it is wedged (cannot turn) or thrown over; 0 = any free cell
+    start_clearance: float = 0.5
 
     def __post_init__(self) -> None:
         _check_choice(self, "task", TASK_TYPES)
@@ -45,6 +50,7 @@ class TaskConfig:
         _check_int(self, "max_subtasks", self.min_subtasks, 4)
         _check_int(self, "max_regions", 1, 8)
         _check_int(self, "attempts", 1, 100000)
+        _check_float(self, "start_clearance", 0.0, 2.0)
 
 
 @dataclass(frozen=True)
@@ -81,6 +87,8 @@ class Sampler:
         self.grid = geodesic.occupancy_grid(house.to_arrays(), geo)
         self.free = np.asarray(self.grid.free)
         self.centers = np.asarray(geodesic.cell_centers(self.grid.origin, geo))
+        # [G, G] bool: cells a start may use (free floor within cfg.start_clearance all around)
+        self.start_ok = geodesic.open_floor(self.free, int(round(cfg.start_clearance / geo.cell_size)))
         self._fields: dict[int, np.ndarray] = {}
 
     def field(self, obj: int) -> np.ndarray:
@@ -104,7 +112,7 @@ class Sampler:
 
     def start_for(self, obj: int, rng: np.random.Generator, lo: float, hi: float) -> np.ndarray | None:
         f = self.field(obj)
-        cells = np.argwhere(np.isfinite(f) & (f >= lo) & (f <= hi))
+        cells = np.argwhere(self.start_ok & np.isfinite(f) & (f >= lo) & (f <= hi))
         if len(cells) == 0:
             return None
         return self.centers[tuple(cells[rng.integers(len(cells))])]
@@ -129,7 +137,8 @@ def sample_r2r(sampler: Sampler, rng: np.random.Generator) -> Episode:
                        tuple(float(v) for v in o.center), sampler.distance_from(obj, xy))
     raise ConfigError(
         f"task.min_distance={cfg.min_distance}, task.max_distance={cfg.max_distance}: house {h.seed} has no "
-        f"start within this geodesic range of any object after {cfg.attempts} draws; widen the range")
+        f"open-floor start (task.start_clearance={cfg.start_clearance}) within this geodesic range of any object after "
+        f"{cfg.attempts} draws; widen the range or lower task.start_clearance")
 
 
 def _nice(name: str) -> str:
