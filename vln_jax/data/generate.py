@@ -49,7 +49,14 @@ from vln_jax.nav import expert as E
 from vln_jax.nav import instructions as I
 from vln_jax.nav.splitting import ACTIONS, Segment, split_trajectory
 from vln_jax.nav.tasks import Episode as R2REpisode
-from vln_jax.nav.tasks import LongHorizonTask, Sampler, TaskConfig, sample_long_horizon, sample_r2r
+from vln_jax.nav.tasks import (
+    LongHorizonTask,
+    Sampler,
+    TaskConfig,
+    sample_long_horizon,
+    sample_r2r,
+    start_mask,
+)
 from vln_jax.world import camera, geodesic, physics, render
 from vln_jax.world.catalog import CATEGORY_NAMES
 from vln_jax.world.scene import House, generate_house
@@ -160,6 +167,7 @@ class PoolSampler(Sampler):
         self.origin = np.asarray(origin, np.float32)
         self.grid = geodesic.Grid(free, self.origin)
         self.centers = np.asarray(geodesic.cell_centers(jnp.asarray(self.origin), geo))
+        self.start_ok = start_mask(free, cfg, geo)
         self._fields = {i: fields[i] for i in range(len(house.objects))}
         self._cells: dict[tuple, np.ndarray] = {}
 
@@ -185,12 +193,8 @@ class PoolSampler(Sampler):
         cells = self._cached(("goal", obj), lambda: np.argwhere(self._fields[obj] <= 1e-6))
         return self.centers[tuple(cells[rng.integers(len(cells))])]
 
-    def start_for(self, obj: int, rng: np.random.Generator, lo: float, hi: float) -> np.ndarray | None:
-        f = self._fields[obj]
-        cells = self._cached(("start", obj, lo, hi), lambda: np.argwhere(np.isfinite(f) & (f >= lo) & (f <= hi)))
-        if len(cells) == 0:
-            return None
-        return self.centers[tuple(cells[rng.integers(len(cells))])]
+    def start_cells(self, obj: int, lo: float, hi: float) -> np.ndarray:
+        return self._cached(("start", obj, lo, hi), lambda: Sampler.start_cells(self, obj, lo, hi))
 
 
 @functools.partial(jax.jit, static_argnames=("geo",))
@@ -277,8 +281,9 @@ def build_pool(cfg: DatasetConfig, log: Callable[[str], None] | None = None) -> 
                 f"task.max_regions, or use larger houses")
         raise ConfigError(
             f"task.min_distance={tcfg.min_distance}, task.max_distance={tcfg.max_distance}: none of the "
-            f"dataset.houses={cfg.houses} houses has a start within this geodesic range of any object (the pool's "
-            f"distances span 0-{longest:.1f} m); widen the range or use larger houses (scene.min_rooms)")
+            f"dataset.houses={cfg.houses} houses has an open-floor start (task.start_clearance={tcfg.start_clearance} m) within this geodesic range "
+            f"of any object (the pool's distances span 0-{longest:.1f} m); widen the range, lower "
+            f"task.start_clearance or use larger houses (scene.min_rooms)")
     pool.build_s = time.perf_counter() - t0
     if log:
         log(f"house pool: {len(houses)} houses, {sum(len(h.objects) for h in houses)} objects, {len(pool.eligible)} eligible "
@@ -297,11 +302,8 @@ def eligible_houses(pool: Pool, cfg: DatasetConfig) -> list[int]:
             except ConfigError:
                 pass
         else:
-            for o in range(len(smp.house.objects)):
-                f = smp.field(o)
-                if np.any(np.isfinite(f) & (f >= t.min_distance) & (f <= t.max_distance)):
-                    out.append(h)
-                    break
+            if any(len(smp.start_cells(o, t.min_distance, t.max_distance)) for o in range(len(smp.house.objects))):
+                out.append(h)
     return out
 
 

@@ -79,6 +79,12 @@ class LongHorizonTask:
     meta: dict = field(default_factory=dict)
 
 
+def start_mask(free: np.ndarray, cfg: TaskConfig, geo: GeodesicConfig) -> np.ndarray:
+    """[G, G] bool: the cells a start may use, free floor with ``cfg.start_clearance`` metres of
+    free cells all around."""
+    return geodesic.open_floor(free, int(round(cfg.start_clearance / geo.cell_size)))
+
+
 class Sampler:
     """Per-house cache of goal sets and distance fields, and the task draws."""
 
@@ -87,8 +93,7 @@ class Sampler:
         self.grid = geodesic.occupancy_grid(house.to_arrays(), geo)
         self.free = np.asarray(self.grid.free)
         self.centers = np.asarray(geodesic.cell_centers(self.grid.origin, geo))
-        # [G, G] bool: cells a start may use (free floor within cfg.start_clearance all around)
-        self.start_ok = geodesic.open_floor(self.free, int(round(cfg.start_clearance / geo.cell_size)))
+        self.start_ok = start_mask(self.free, cfg, geo)
         self._fields: dict[int, np.ndarray] = {}
 
     def field(self, obj: int) -> np.ndarray:
@@ -110,9 +115,13 @@ class Sampler:
         cells = np.argwhere(f <= 1e-6)
         return self.centers[tuple(cells[rng.integers(len(cells))])]
 
-    def start_for(self, obj: int, rng: np.random.Generator, lo: float, hi: float) -> np.ndarray | None:
+    def start_cells(self, obj: int, lo: float, hi: float) -> np.ndarray:
+        """[N, 2] grid indices a start may use: open floor, geodesic distance to ``obj`` in [lo, hi]."""
         f = self.field(obj)
-        cells = np.argwhere(self.start_ok & np.isfinite(f) & (f >= lo) & (f <= hi))
+        return np.argwhere(self.start_ok & np.isfinite(f) & (f >= lo) & (f <= hi))
+
+    def start_for(self, obj: int, rng: np.random.Generator, lo: float, hi: float) -> np.ndarray | None:
+        cells = self.start_cells(obj, lo, hi)
         if len(cells) == 0:
             return None
         return self.centers[tuple(cells[rng.integers(len(cells))])]
