@@ -281,9 +281,9 @@ def build_pool(cfg: DatasetConfig, log: Callable[[str], None] | None = None) -> 
                 f"task.max_regions, or use larger houses")
         raise ConfigError(
             f"task.min_distance={tcfg.min_distance}, task.max_distance={tcfg.max_distance}: none of the "
-            f"dataset.houses={cfg.houses} houses has an open-floor start (task.start_clearance={tcfg.start_clearance} m) within this geodesic range "
-            f"of any object (the pool's distances span 0-{longest:.1f} m); widen the range, lower "
-            f"task.start_clearance or use larger houses (scene.min_rooms)")
+            f"dataset.houses={cfg.houses} houses has an open-floor start (task.start_clearance="
+            f"{tcfg.start_clearance} m) within this geodesic range of any object (the pool's distances span "
+            f"0-{longest:.1f} m); widen the range, lower task.start_clearance or use larger houses (scene.min_rooms)")
     pool.build_s = time.perf_counter() - t0
     if log:
         log(f"house pool: {len(houses)} houses, {sum(len(h.objects) for h in houses)} objects, {len(pool.eligible)} eligible "
