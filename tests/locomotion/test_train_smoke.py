@@ -15,8 +15,23 @@ from vln_jax.locomotion.config import REWARD_TERMS, LocomotionTrainConfig, prese
 def test_smoke_training_writes_artefacts(tmp_path):
     from experiments.train_locomotion import main
 
+    from jax import monitoring
+
+    compiled: list[str] = []  # names of the programs XLA compiles during the first run
+    listening = [True]
+
+    def on_duration(event, _s, fun_name=None, **_):  # noqa: ANN001, ANN202
+        if listening[0] and event == "/jax/core/compile/backend_compile_duration":
+            compiled.append(str(fun_name))
+
+    monitoring.register_event_duration_secs_listener(on_duration)
     out = str(tmp_path / "go2_joystick")
-    assert main(["--out", out, "--preset", "smoke", "--no-progress"]) == 0
+    try:
+        assert main(["--out", out, "--preset", "smoke", "--no-progress"]) == 0
+    finally:
+        listening[0] = False
+    # brax's eval unroll is compiled once, not once for the initial and once for trained params
+    assert compiled.count("jit(generate_eval_unroll)") <= 1, compiled
     for name in ("policy.npz", "policy.config.json", "log.jsonl", "reward.png"):
         assert os.path.getsize(os.path.join(out, name)) > 0, name
     rows = [json.loads(line) for line in open(os.path.join(out, "log.jsonl"))]
@@ -36,14 +51,14 @@ def test_smoke_training_writes_artefacts(tmp_path):
     assert a.shape == (12,) and np.all(np.abs(np.asarray(a)) <= 1.0)
     assert isinstance(preset("paper"), LocomotionTrainConfig)
 
-    # resume: a second run continues from train_state.npz and counts steps on (on flat floor with
-    # one proxy box: the resume path does not depend on the houses, and the smaller MJX graph
-    # halves this run's trace + compile on CPU)
+    # resume: a second run continues from train_state.npz and counts steps on. It uses the
+    # first run's config, so every program it needs comes from the compilation cache (brax's
+    # eval unroll is fed host copies of the params, see train._patch_brax_evaluator; without
+    # that the restored params' types differ and the whole run recompiles)
     state = os.path.join(out, "train_state.npz")
     assert os.path.getsize(state) > 0
     out2 = str(tmp_path / "resumed")
-    assert main(["--out", out2, "--preset", "smoke", "--no-progress", "--resume-from", state,
-                 "--env.num_houses", "0", "--env.physics.n_proxies", "1"]) == 0
+    assert main(["--out", out2, "--preset", "smoke", "--no-progress", "--resume-from", state]) == 0
     rows2 = [json.loads(line) for line in open(os.path.join(out2, "log.jsonl"))]
     assert rows2[0]["steps"] == 0 and rows2[0]["steps_total"] == meta["env_steps"]
     assert P.load_policy(os.path.join(out2, "policy.npz"))[1]["env_steps"] >= 2 * 320

@@ -138,6 +138,31 @@ def _patch_jax_for_brax() -> None:
     jax.device_put_replicated = device_put_replicated
 
 
+def _patch_brax_evaluator() -> None:
+    """Make brax's eval unroll compile once per run instead of twice.
+
+    brax 0.14.2 calls ``Evaluator.run_evaluation`` first with the initial params (no sharding,
+    a weak-typed ``std_eps``) and then with params sliced from the pmapped training state
+    (pmap-sharded, strong types); the differing input types retrace and recompile the whole
+    eval unroll (~35 s on CPU for the smoke preset). Handing it host copies both times gives
+    one set of input types. The params are a few hundred KiB, so the copy costs nothing.
+    """
+    import jax
+    import jax.numpy as jnp
+    from brax.training import acting
+
+    run_evaluation = acting.Evaluator.run_evaluation
+    if getattr(run_evaluation, "_vln_host_params", False):
+        return
+
+    def run_with_host_params(self, policy_params, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        host = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), policy_params)
+        return run_evaluation(self, host, *args, **kwargs)
+
+    run_with_host_params._vln_host_params = True  # type: ignore[attr-defined]
+    acting.Evaluator.run_evaluation = run_with_host_params
+
+
 def train(cfg: LocomotionTrainConfig, out_dir: str, progress: bool = True,
           resume_from: str | None = None) -> dict[str, Any]:
     """Run brax PPO on the joystick env; returns paths and the last eval metrics.
@@ -149,6 +174,7 @@ def train(cfg: LocomotionTrainConfig, out_dir: str, progress: bool = True,
     from brax.training.agents.ppo import train as ppo
 
     _patch_jax_for_brax()
+    _patch_brax_evaluator()
     os.makedirs(out_dir, exist_ok=True)
     paths = {
         "policy": os.path.join(out_dir, "policy.npz"),
