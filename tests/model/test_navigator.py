@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from vln_jax.model import navigator as nav
-from vln_jax.train import losses, optim
+from vln_jax.train import optim
 from vln_jax.train.config import OptimConfig
 
 CFG = nav.preset("small")
@@ -78,31 +78,32 @@ def test_batched_equals_single(model):
         np.testing.assert_allclose(np.asarray(out[i]), np.asarray(apply(params, *e).logits), rtol=1e-4, atol=1e-5)
 
 
+def two_episode_batch(seeds: tuple[int, int]) -> dict:
+    """A training batch of two 2-step episodes, the second padded at t=1 (``loop.train_step``
+    keys); both tests below use these shapes, so they share one compiled fp32 train step."""
+    eps = [episode(s, t=2) for s in seeds]
+    b = dict(zip(("ids", "lang_mask", "rgb", "depth"), (jnp.stack(x) for x in zip(*eps))))
+    b["actions"] = jnp.array([[0, 1], [2, 2]], jnp.int32)
+    b["valid"] = jnp.array([[1, 1], [1, 0]], bool)
+    return b
+
+
+OCFG = OptimConfig(lr=1e-3)
+
+
 def test_it_learns_two_episodes():
-    """Teacher forcing with masked CE + AdamW overfits two tiny episodes."""
+    """The training loop's step (teacher forcing, masked CE, AdamW, dropout on) overfits two tiny
+    episodes."""
+    from vln_jax.train.loop import train_step
+
     params = jax.jit(nav.init, static_argnums=1)(jax.random.PRNGKey(1), CFG)
-    eps = [episode(s) for s in (5, 6)]
-    batch = [jnp.stack(x) for x in zip(*eps)]
-    targets = jnp.array([[0, 1, 2, 0], [2, 2, 1, 0]], jnp.int32)
-    valid = jnp.array([[1, 1, 1, 1], [1, 1, 1, 0]], bool)  # second episode is padded at t=3
-    ocfg = OptimConfig(lr=3e-3, schedule="constant", weight_decay=0.0)
-
-    def loss_fn(p):
-        logits = jax.vmap(lambda *e: nav.apply(p, *e, CFG).logits)(*batch)
-        return losses.masked_cross_entropy(logits, targets, valid)["loss"]
-
-    @jax.jit
-    def train_step(p, s):
-        loss, g = jax.value_and_grad(loss_fn)(p)
-        p, s, _ = optim.update(g, s, p, ocfg)
-        return p, s, loss
-
-    state = optim.init(params, ocfg)
+    b = two_episode_batch((5, 6))
+    state = optim.init(params, OCFG)
     first = None
-    for _ in range(60):
-        params, state, loss = train_step(params, state)
-        first = float(loss) if first is None else first
-    assert float(loss) < 0.3 * first, (first, float(loss))
+    for i in range(60):
+        params, state, st = train_step(params, state, b, jax.random.PRNGKey(100 + i), CFG, OCFG)
+        first = float(st["loss"]) if first is None else first
+    assert float(st["loss"]) < 0.3 * first, (first, float(st["loss"]))
 
 
 def test_bad_inputs_name_expected_shape_and_dtype(model):
@@ -136,14 +137,11 @@ def test_mixed_precision_bf16_close_to_fp32():
 
     cfg16 = dataclasses.replace(CFG, compute_dtype="bfloat16")
     params = jax.jit(nav.init, static_argnums=1)(jax.random.PRNGKey(3), CFG)
+    b = two_episode_batch((8, 9))
     eps = [episode(s, t=2) for s in (8, 9)]
-    b = dict(zip(("ids", "lang_mask", "rgb", "depth"), (jnp.stack(x) for x in zip(*eps))))
-    b["actions"] = jnp.array([[0, 1], [2, 2]], jnp.int32)
-    b["valid"] = jnp.array([[1, 1], [1, 0]], bool)
-    ocfg = OptimConfig(lr=1e-3)
     key = jax.random.PRNGKey(4)
-    p32, _, s32 = train_step(params, optim.init(params, ocfg), b, key, CFG, ocfg)
-    p16, o16, s16 = train_step(params, optim.init(params, ocfg), b, key, cfg16, ocfg)
+    p32, _, s32 = train_step(params, optim.init(params, OCFG), b, key, CFG, OCFG)
+    p16, o16, s16 = train_step(params, optim.init(params, OCFG), b, key, cfg16, OCFG)
     assert abs(float(s16["loss"]) - float(s32["loss"])) < 2e-2 * float(s32["loss"]), (s16, s32)
     assert abs(float(s16["grad_norm"]) / float(s32["grad_norm"]) - 1) < 0.1
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(p16)), "master weights must stay f32"
