@@ -208,7 +208,8 @@ def test_house_split_cli_and_vocab(native, tmp_path):
 
     run = str(tmp_path / "cli")
     assert train_navigator.main(["--data", native, "--out", run, "--iterations", "1", "--batch-size", "2",
-                                 "--split", "house", "--no-progress", "--render-batch", "16"]) == 0
+                                 "--split", "house", "--no-progress", "--render-batch", "16",
+                                 "--lr", "1e-3"]) == 0  # KW's optimiser: the runs' compiled step serves
     cfg = json.load(open(os.path.join(run, "config.json")))
     t = cfg["train"]
     assert cfg["navigator"]["num_actions"] == 3 and t["split"] == "house" and t["houses_train_val"] == [1, 1]
