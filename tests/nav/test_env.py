@@ -82,8 +82,10 @@ def test_batched_step_equals_single(setup):
     scene, fields, near, far, fns = setup
     reset, step = fns[False]
     starts = jnp.stack([start(near), start(far)])
-    b_reset = jax.vmap(lambda st: reset(scene, fields, 1, st))
-    sb = b_reset(starts)
+    # the batch of states is stacked from single resets (the batched reset runs inside every
+    # closed-loop rollout, tests/eval/test_closed_loop.py; compiling it here costs ~18 s)
+    singles = [reset(scene, fields, 1, st) for st in starts]
+    sb = jax.tree.map(lambda *x: jnp.stack(x), *singles)
     sb = jax.vmap(lambda s: step(s, jnp.int32(FORWARD)))(sb)
     for i, st in enumerate(starts):
         s1 = step(reset(scene, fields, 1, st), jnp.int32(FORWARD))
