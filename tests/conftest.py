@@ -18,30 +18,6 @@ jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
-# Long files first. xdist's --dist loadfile hands files to the workers one at a time in
-# collection order, so a long file collected late can leave one worker running alone at the
-# end (a clean 2-core clone: 1209 s wall for 2134 s of tests). Longest-first evens the two
-# workers out. Order: the files over 20 s in a clean-clone profile (tools/suite_profile.py),
-# longest first; files not listed follow in their usual order. Only the order changes.
-_LONG_FIRST = (
-    "tests/locomotion/test_train_smoke.py", "tests/eval/test_closed_loop.py",
-    "tests/data/test_multi_device.py", "tests/train/test_native_train.py", "tests/nav/test_env.py",
-    "tests/train/test_dagger.py", "tests/world/test_render.py", "tests/test_scaling_bench.py",
-    "tests/eval/test_bench_eval.py", "tests/test_examples.py", "tests/eval/test_evaluate_lh.py",
-    "tests/eval/test_evaluate_navigator.py", "tests/data/test_generate.py", "tests/eval/test_evaluate.py",
-    "tests/locomotion/test_env.py", "tests/model/test_navigator.py", "tests/world/test_physics.py",
-    "tests/data/test_generate_walking.py", "tests/train/test_parallel.py", "tests/locomotion/test_sim2sim.py",
-    "tests/data/test_generate_lh.py", "tests/model/test_memory.py", "tests/world/test_render_pallas.py",
-    "tests/locomotion/test_shipped_policy.py", "tests/train/test_native_train_lh.py",
-    "tests/train/test_bench_navigator.py", "tests/world/test_scene.py",
-)
-
-
-def pytest_collection_modifyitems(items):  # noqa: ANN001, ANN201
-    rank = {f: i for i, f in enumerate(_LONG_FIRST)}
-    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable: files stay whole
-
-
 # VLN_TEST_PROFILE=<file.jsonl>: one line per test phase with its wall time and the seconds JAX
 # spent tracing and compiling in it (to find what makes the suite slow; tools/suite_profile.py
 # sums them per file).
