@@ -13,9 +13,9 @@ from vln_jax.locomotion.config import REWARD_TERMS, LocomotionTrainConfig, prese
 
 
 def test_smoke_training_writes_artefacts(tmp_path):
-    from experiments.train_locomotion import main
-
     from jax import monitoring
+
+    from experiments.train_locomotion import main
 
     compiled: list[str] = []  # names of the programs XLA compiles during the first run
     listening = [True]
