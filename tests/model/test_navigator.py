@@ -138,7 +138,6 @@ def test_mixed_precision_bf16_close_to_fp32():
     cfg16 = dataclasses.replace(CFG, compute_dtype="bfloat16")
     params = jax.jit(nav.init, static_argnums=1)(jax.random.PRNGKey(3), CFG)
     b = two_episode_batch((8, 9))
-    eps = [episode(s, t=2) for s in (8, 9)]
     key = jax.random.PRNGKey(4)
     p32, _, s32 = train_step(params, optim.init(params, OCFG), b, key, CFG, OCFG)
     p16, o16, s16 = train_step(params, optim.init(params, OCFG), b, key, cfg16, OCFG)
@@ -147,7 +146,8 @@ def test_mixed_precision_bf16_close_to_fp32():
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(p16)), "master weights must stay f32"
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(o16.mu))
     # the forward really runs bf16 matmuls / convs, and only with compute_dtype="bfloat16"
-    one = lambda c: str(jax.make_jaxpr(functools.partial(nav.apply, cfg=c))(params, *eps[0]))
+    first = [b[k][0] for k in ("ids", "lang_mask", "rgb", "depth")]  # episode 8's inputs
+    one = lambda c: str(jax.make_jaxpr(functools.partial(nav.apply, cfg=c))(params, *first))
     assert "bf16" in one(cfg16) and "bf16" not in one(CFG)
     with pytest.raises(Exception, match="navigator.compute_dtype"):
         dataclasses.replace(CFG, compute_dtype="float16")
