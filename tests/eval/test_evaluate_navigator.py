@@ -1,6 +1,6 @@
 """``python -m experiments.evaluate --checkpoint`` end to end with a random-init small-preset
 navigator run folder (vocab.txt + checkpoints/) on the tiny dataset of test_evaluate.py: the
-report, maps, a video and an attention plot (from the rerun with attention recorded); the
+report, maps, a video and an attention plot (recorded by the metrics rollout itself); the
 training houses are unknown (the run config records none), which the report says."""
 
 import os

@@ -182,3 +182,27 @@ def test_without_house_contact_the_same_push_goes_through(rollout):
     for _ in range(100):
         data = step(data, boxes, ctrl)
     assert float(data.qpos[0, 0]) > WALL_FACE, "without contact the robot should pass the wall line"
+
+
+def test_position_stage_reset_steps_like_a_full_forward():
+    """Reset computes only poses and contacts (physics.position_stage); the first mjx.step after it
+    equals the first step after a full mjx.forward bit for bit, and the fields a reset is read
+    through (body/site poses, contacts) equal forward's."""
+    from mujoco import mjx
+
+    world = physics.make_world(PhysicsConfig(n_proxies=0))
+    m = world.model
+    qpos = jnp.asarray(robot.HOME_QPOS, jnp.float32).at[0:3].set(jnp.array([0.3, -0.2, 0.36]))
+    qpos = qpos.at[3:7].set(jnp.array([np.cos(0.35), 0.0, 0.0, np.sin(0.35)], jnp.float32))
+    d0 = mjx.make_data(m).replace(qpos=qpos, qvel=jnp.full(m.nv, 0.05, jnp.float32),
+                                  ctrl=jnp.asarray(robot.HOME_CTRL, jnp.float32))
+    full = jax.jit(lambda d: mjx.forward(m, d))(d0)
+    lite = jax.jit(lambda d: physics.position_stage(m, d))(d0)
+    for name in ("xpos", "xquat", "xmat", "site_xpos", "geom_xpos", "cam_xpos"):
+        np.testing.assert_array_equal(getattr(lite, name), getattr(full, name), err_msg=name)
+    np.testing.assert_array_equal(lite._impl.contact.dist, full._impl.contact.dist)
+    assert float(jnp.abs(full.qacc).max()) > 0 and float(jnp.abs(lite.qacc).max()) == 0  # lite skips dynamics
+    step = jax.jit(lambda d: mjx.step(m, d))
+    a, b = step(full), step(lite)
+    for name in ("qpos", "qvel", "qacc", "xpos", "sensordata"):
+        np.testing.assert_array_equal(getattr(b, name), getattr(a, name), err_msg=name)

@@ -14,7 +14,8 @@ asked, computes the metrics per episode (:mod:`vln_jax.eval.report`), and writes
     maps/ep_<index>_<mount>.png     expert (dataset) vs agent paths, first ``maps`` episodes
     videos/ep_<index>_<mount>.mp4   RGB | depth | map | action probabilities, first ``videos``
     attention/ep_<index>_<mount>.png  (navigator) state->instruction / state->visual attention
-                    and action probabilities, from a rerun of those episodes with attention
+                    and action probabilities, recorded by the metrics rollout while a batch's
+                    attention is <= 64 MB, else from a rerun of those episodes with attention
 
 Training houses of a checkpoint are read from its run config (``TRAIN_HOUSE_KEYS``); a config
 that records none makes the overlap unknown (said in the report), never guessed.
@@ -393,12 +394,19 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
         bar = tqdm(total=n * len(mounts), unit="ep", desc=f"eval {agent.name}", dynamic_ncols=True)
     key = jax.random.key(ecfg.seed)
     envs = {}
+    # navigator attention figures: while the attention of a batch is small (<= 64 MB), the metrics
+    # rollout records it (one program to compile, the first batch's kept); beyond that a second,
+    # attention-recording rollout runs on the first episodes after the metrics
+    want_att = ecfg.agent == "navigator" and ecfg.videos > 0
+    att_bytes = 4 * b * n_dec * sum(int(np.prod(sh)) for sh in agent.attention_shape)  # recorded per batch
+    inline_att = want_att and att_bytes <= 64 * 2**20
+    att_recs: dict[str, Any] = {}
     try:
         for mount in mounts:
             ncam = dataclasses.replace(nav_cfg, camera=dataclasses.replace(nav_cfg.camera, mount=mount))
             env = nav.NavEnv(world, policy, ncam)
             envs[mount] = env
-            run = slim_rollout(cl.make_rollout(env, agent, decisions=n_dec))
+            run = slim_rollout(cl.make_rollout(env, agent, record_attention=inline_att, decisions=n_dec))
             t_m = time.perf_counter()
             first_s = None
             for bi, (idx, real) in enumerate(plan):
@@ -406,6 +414,8 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
                 sl = jax.device_get(run(params, tables, jnp.asarray(idx), jax.random.fold_in(key, bi)))
                 if first_s is None:
                     first_s = time.perf_counter() - t0
+                if inline_att and bi == 0:
+                    att_recs[mount] = jax.tree.map(lambda x: x[: min(ecfg.videos, n)], sl.recs)
                 res = _results(sl, gt_len[idx])
                 sub = np.concatenate([np.zeros((len(idx), 1), np.int64), np.asarray(sl.recs.subtask)], axis=1)
                 for j in range(real):
@@ -472,14 +482,16 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
             R.save_episode_video(p, house, scene, envs[mount].cfg.camera, kp["qpos0"][:3], kp["qpos0"][3:7],
                                  kp["pos"], kp["quat"], kp["probs"], r["actions"], goal, e.steps["robot_pos"][:, :2])
             files["videos"].append(os.path.relpath(p, ecfg.out))
-    if ecfg.agent == "navigator" and ecfg.videos > 0:
+    if want_att:
         k = min(ecfg.videos, n)
         inv = {v: t for t, v in tok.vocab.items()}
         for mount in mounts:
-            att = cl.make_rollout(envs[mount], agent, record_attention=True, decisions=n_dec)
-            idx = jnp.arange(k, dtype=jnp.int32)
-            _, _, recs = att(params, E.gather(tables, idx), jax.random.key(ecfg.seed))
-            recs = jax.device_get(recs)
+            if mount in att_recs:
+                recs = att_recs[mount]
+            else:
+                att = cl.make_rollout(envs[mount], agent, record_attention=True, decisions=n_dec)
+                idx = jnp.arange(k, dtype=jnp.int32)
+                _, _, recs = jax.device_get(att(params, E.gather(tables, idx), jax.random.key(ecfg.seed)))
             os.makedirs(os.path.join(ecfg.out, "attention"), exist_ok=True)
             for j in range(k):
                 e = eps[j]

@@ -240,7 +240,7 @@ class JoystickEnv(Env):
         qpos = qpos.at[0:2].set(xy).at[7:19].add(dq)
         qpos = qpos.at[3:7].set(jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)]))
         data = mjx.make_data(world.model).replace(qpos=qpos, ctrl=self._home_ctrl)
-        data = mjx.forward(world.model, data)  # (same as physics.reset_data, plus joint noise)
+        data = physics.position_stage(world.model, data)  # (as physics.reset_data, plus joint noise)
 
         switching = jax.random.uniform(k_sw) < self.cfg.command.switch_prob
         cmd = sample_command(k_cmd, self.cfg, switching)

@@ -143,11 +143,28 @@ def control_step(world: World, data: mjx.Data, ctrl: jax.Array, boxes: Collision
     return data
 
 
+def position_stage(model: mjx.Model, data: mjx.Data) -> mjx.Data:
+    """The position-dependent part of ``mjx.forward`` that a fresh state is read through: body and
+    site poses (kinematics, com_pos), camera poses (camlight) and the contacts (collision).
+
+    Used instead of ``mjx.forward`` at reset: ``mjx.step`` recomputes every derived quantity from
+    (qpos, qvel, ctrl, act, qacc_warmstart, time) before integrating, so the first step after this
+    equals the first step after a full forward bit for bit (tests/world/test_physics.py), while the
+    compiled reset skips the mass matrix, constraint build, solver and sensors (the MJX forward
+    program is 6.9 s of CPU compile against 2.6 s for this one). Fields it leaves at their
+    ``make_data`` values (qacc, efc_*, qfrc_*, sensordata, ...) are only valid after a step."""
+    data = mjx.kinematics(model, data)
+    data = mjx.com_pos(model, data)
+    data = mjx.camlight(model, data)
+    return mjx.collision(model, data)
+
+
 def reset_data(world: World, base_xy: jax.Array, yaw: jax.Array) -> mjx.Data:
-    """Go2 in its home pose standing at ``base_xy`` [2] facing ``yaw`` (radians)."""
+    """Go2 in its home pose standing at ``base_xy`` [2] facing ``yaw`` (radians); poses and contacts
+    computed (:func:`position_stage`), the rest by the first step."""
     qpos = jnp.asarray(robot.HOME_QPOS, dtype=jnp.float32)
     qpos = qpos.at[0:2].set(base_xy)
     qpos = qpos.at[3:7].set(jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)]))
     data = mjx.make_data(world.model)
     data = data.replace(qpos=qpos, ctrl=jnp.asarray(robot.HOME_CTRL, dtype=jnp.float32))
-    return mjx.forward(world.model, data)
+    return position_stage(world.model, data)
