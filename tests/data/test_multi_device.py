@@ -1,7 +1,7 @@
 """Device-parallel generation (vln_jax.data.multi_device) on CPU with forced host devices, each
-run in a subprocess (XLA_FLAGS must be set before JAX starts). Tiny config of test_generate.py
-(16x16 camera, 2 envs and 4 attempts per chunk per device, standing policy, tasks within the
-success distance). Invariants: valid shards with global chunk names, the manifest verifies, the
+run in a subprocess (XLA_FLAGS must be set before JAX starts). The shared tiny R2R config of
+tests/helpers.py with 10 episodes (16x16 frames stored, 2 envs and 4 attempts per chunk per
+device, standing policy, tasks within the success distance). Invariants: valid shards with global chunk names, the manifest verifies, the
 episode count is right, the same seed gives the same dataset twice and after a kill + resume,
 a chunk gives the same numbers on either device, and 2 devices give the very dataset
 (dataset_hash) that plain generate.generate gives on one device."""
@@ -25,13 +25,9 @@ jax.config.update("jax_default_matmul_precision", "highest")
 if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 import numpy as np
-from vln_jax.config import CameraConfig, GeodesicConfig, SceneConfig
 from vln_jax.data import generate as G, multi_device as MD, shards as S
-from vln_jax.nav.env import NavConfig
-from vln_jax.nav.tasks import TaskConfig
-NAV = NavConfig(camera=CameraConfig(width=16, height=16), geodesic=GeodesicConfig(grid_size=128), max_control_steps=40)
-CFG = G.DatasetConfig(episodes=10, batch=2, chunk=4, houses=2, scene=SceneConfig(min_rooms=3, max_rooms=4),
-                      task=TaskConfig(min_distance=0.0, max_distance=0.9), nav=NAV)
+from tests.data.test_multi_device import config
+CFG = config()
 POLICY = G.standing_policy()
 quiet = lambda *_: None
 out = sys.argv[1]
@@ -55,11 +51,20 @@ h10 = jax.device_get(mg.launch(mg.inputs([1, 0])[1]))
 same = jax.tree.map(lambda x, y: bool(np.array_equal(x[0], y[1]) and np.array_equal(x[1], y[0])), h01, h10)
 res["device_independent"] = all(jax.tree.leaves(same))
 res["sharded"] = list(mg.launch(mg.inputs([0, 1])[1]).outcome.success.sharding.spec)
-# plain generate.generate runs on one device (the default one), in this same process
-res["single_hash"] = G.generate(CFG, os.path.join(out, "single"), POLICY, progress=False, log=quiet,
-                                pool=pool).dataset_hash()
 print("RESULT " + json.dumps(res))
 """
+
+
+def config():  # noqa: ANN201
+    """The shared tiny R2R dataset's config (tests/helpers.py) with 10 episodes: its rollout
+    program is the one the shared dataset compiled, so the one-device run in the test process
+    takes it from the compilation cache (a forced-device subprocess cannot: the key includes the
+    device count)."""
+    import dataclasses
+
+    from tests import helpers
+
+    return dataclasses.replace(helpers.r2r_dataset_config(), episodes=10)
 
 
 def run(script: str, devices: int, out: str) -> dict:
@@ -103,9 +108,14 @@ def test_two_devices_valid_shards_deterministic_resumable(two):
         assert all(S.sha256_file(os.path.join(root, s.file)) == s.sha256 for s in m.shards)
 
 
-def test_one_device_generate_equals_two_devices(two):
+def test_one_device_generate_equals_two_devices(two, tmp_path):
+    from vln_jax.data import generate as G
+
     _, r2 = two
-    assert r2["single_hash"] == r2["hashes"][0], "plain generate() on 1 device and 2-device generation differ"
+    # plain generate.generate on the one device of this (test) process
+    single = G.generate(config(), str(tmp_path / "single"), G.standing_policy(), progress=False,
+                        log=lambda *_: None).dataset_hash()
+    assert single == r2["hashes"][0], "plain generate() on 1 device and 2-device generation differ"
 
 
 def test_layout_helpers():
