@@ -97,7 +97,9 @@ def shared_dataset(tmp_path_factory, name: str, cfg, policy: PolicyParams) -> st
 def r2r_dataset_config():  # noqa: ANN201
     """The tiny R2R dataset of tests/data/test_generate.py, test_evaluate.py and
     test_evaluate_navigator.py (6 episodes, 2 envs, 4 attempts per chunk, 16x16 camera, frames
-    stored, standing policy): every task starts within the success distance."""
+    stored, standing policy): every task starts within the success distance. The 100 control
+    steps (5 decisions) are for tests/train/test_native_train.py, whose dataset differs from this
+    one only on the host side (failures kept, farther tasks), so both share one compiled rollout."""
     from vln_jax.config import CameraConfig, SceneConfig
     from vln_jax.data import generate as G
     from vln_jax.nav.env import NavConfig
@@ -107,7 +109,7 @@ def r2r_dataset_config():  # noqa: ANN201
         episodes=6, batch=2, chunk=4, houses=2, store_images=True, scene=SceneConfig(min_rooms=3, max_rooms=4),
         task=TaskConfig(min_distance=0.0, max_distance=0.9),
         nav=NavConfig(camera=CameraConfig(width=16, height=16), geodesic=GeodesicConfig(grid_size=128),
-                      max_control_steps=40),
+                      max_control_steps=100),
         policy_sha256="standing")
 
 

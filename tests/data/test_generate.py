@@ -34,7 +34,7 @@ CFG = helpers.r2r_dataset_config()
 # the same dataset through the runner's flags
 FLAGS = ["--episodes", "6", "--batch", "2", "--chunk", "4", "--houses", "2", "--store-images", "--preset", "small",
          "--scene.max_rooms", "4", "--nav.camera.width", "16", "--nav.camera.height", "16",
-         "--nav.geodesic.grid_size", "128", "--nav.max_control_steps", "40", "--task.min_distance", "0",
+         "--nav.geodesic.grid_size", "128", "--nav.max_control_steps", "100", "--task.min_distance", "0",
          "--task.max_distance", "0.9", "--no-progress"]
 POLICY = G.standing_policy()
 

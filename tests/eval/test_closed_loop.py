@@ -33,17 +33,21 @@ def setup():
 
 
 @pytest.fixture(scope="module")
-def oracle_run(setup):
+def baseline_runs(setup):
+    """The three baselines through one compiled rollout (cl.baseline_agent, index at run time)."""
     env, eps, _ = setup
-    return cl.make_rollout(env, cl.oracle_agent(env.cfg))(None, eps, jax.random.key(0))
+    run = cl.make_rollout(env, cl.baseline_agent(env.cfg))
+    return {name: run(jnp.int32(i), eps, jax.random.key(0)) for i, name in enumerate(cl.BASELINES)}
 
 
-def test_baselines_run_and_record(setup, oracle_run):
+@pytest.fixture(scope="module")
+def oracle_run(baseline_runs):
+    return baseline_runs["oracle"]
+
+
+def test_baselines_run_and_record(setup, baseline_runs):
     env, eps, _ = setup
-    # one rollout per agent costs a compile of the whole loop (~40 s on CPU): the oracle runs
-    # here, the random agent end to end in tests/eval/test_evaluate.py; the forward agent's
-    # decision is checked on the oracle run's start state
-    s0, s_t, recs = oracle_run
+    s0, s_t, recs = baseline_runs["oracle"]
     assert recs.action.shape == (2, T)
     assert recs.probs.shape == (2, T, 4)
     a = np.asarray(recs.action)
@@ -52,10 +56,16 @@ def test_baselines_run_and_record(setup, oracle_run):
     assert np.all(np.asarray(s_t.done)), "the step budget ends the episode"
     res = cl.episode_results(s0, s_t, recs, np.ones(2))
     assert res[0]["dist"].shape == (T + 1,) and res[0]["valid"].all()
-    fwd = cl.forward_agent()
-    s_one = jax.tree.map(lambda x: x[0], s0)
-    _, probs, _ = fwd.act(None, fwd.init(None, eps), s_one, jax.random.key(0))
-    assert int(np.argmax(np.asarray(probs))) == expert.FORWARD and float(np.max(probs)) == 1.0
+    # the same program with index "forward": forward every decision
+    _, _, fwd = baseline_runs["forward"]
+    assert np.all(np.asarray(fwd.action) == expert.FORWARD) and np.all(np.asarray(fwd.probs).max(-1) == 1.0)
+    # index "random": the draws of random_agent with the rollout's per-episode, per-decision keys
+    _, _, rnd = baseline_runs["random"]
+    ra = cl.random_agent(long_horizon=False)
+    for i, k_ep in enumerate(jax.random.split(jax.random.key(0), 2)):
+        want = [int(np.argmax(ra.act(None, (), None, k)[1])) for k in jax.random.split(k_ep, T)]
+        assert np.asarray(rnd.action[i]).tolist() == want
+    assert not np.array_equal(np.asarray(rnd.action), np.asarray(fwd.action))
 
 
 def test_oracle_matches_expert_action_at_start(setup, oracle_run):

@@ -1,5 +1,5 @@
 """``python -m experiments.evaluate`` end to end on a tiny R2R dataset (CPU: 16x16 camera, 3-4 room
-houses, 4 of its 6 episodes, 2 decisions, standing locomotion policy, so every task starts within the
+houses, 4 of its 6 episodes, 5 decisions, standing locomotion policy, so every task starts within the
 success distance) with the oracle and the random agent: the report files exist, the metrics
 are finite, the oracle's SR >= the random agent's. The bad-input errors come before any rollout
 (nothing is written to --out). The navigator checkpoint: test_evaluate_navigator.py."""

@@ -24,25 +24,23 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vln_jax.config import CameraConfig, GeodesicConfig, SceneConfig
+from tests import helpers
 from vln_jax.data import generate as G
 from vln_jax.data import rerender
 from vln_jax.data import shards as S
 from vln_jax.eval.closed_loop import NAVIGATOR_TO_ENV, navigator_frame_inputs
 from vln_jax.model.navigator import preset
-from vln_jax.nav.env import NavConfig
 from vln_jax.nav.tasks import TaskConfig
 from vln_jax.train import checkpoint, loop
 from vln_jax.train import data as data_mod
 from vln_jax.train import shard_data as SD
 from vln_jax.train.config import OptimConfig
 
-DCFG = G.DatasetConfig(
-    episodes=6, batch=2, chunk=4, houses=2, keep_failures=True,
-    scene=SceneConfig(min_rooms=3, max_rooms=4),
-    task=TaskConfig(min_distance=1.5, max_distance=4.0),
-    nav=NavConfig(camera=CameraConfig(width=16, height=16), geodesic=GeodesicConfig(grid_size=128),
-                  max_control_steps=100))  # 100 / 20 = 5 decisions per (failed) episode
+# the shared tiny R2R config (tests/helpers.py: 2 houses, 16x16 frames, 100 control steps = 5
+# decisions per (failed) episode) with failures kept and farther tasks: host-side differences
+# only, so the generator's compiled rollout is the shared dataset's
+DCFG = dataclasses.replace(helpers.r2r_dataset_config(), keep_failures=True,
+                           task=TaskConfig(min_distance=1.5, max_distance=4.0))
 LENGTHS = (5, 3, 4, 2, 5, 1)  # actions per episode after the edit
 CFG = preset("small")
 KW = dict(batch_size=2, val_every=100, ckpt_every=2, seed=0, progress=False,

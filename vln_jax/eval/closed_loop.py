@@ -13,7 +13,8 @@ An :class:`Agent` is a pair of pure functions closed over its static config:
 StepRecord)`` that vmaps a ``lax.scan`` over decisions across a batch of episodes (each in its
 own house). The greedy action (argmax of ``probs``) is taken; a finished episode is frozen by
 the env. Baselines: :func:`random_agent`, :func:`forward_agent`, :func:`oracle_agent` (the PD
-expert re-planning on the geodesic field).
+expert re-planning on the geodesic field), and :func:`baseline_agent`, all three behind one
+run-time index (one compile for every baseline).
 
 Navigator action indices map to env actions by :data:`NAVIGATOR_TO_ENV` (forward, left, right,
 then stop for 4-action checkpoints), the order of the training labels
@@ -117,6 +118,27 @@ def oracle_agent(cfg: nav.NavConfig, ecfg: expert.ExpertConfig | None = None) ->
         return free, jax.nn.one_hot(a, NUM_ENV_ACTIONS), _no_attention(((1, 1, 1), (1, 1, 2)))
 
     return Agent("oracle", init, act)
+
+
+BASELINES = ("random", "forward", "oracle")  # baseline_agent's params: the index of one
+
+
+def baseline_agent(cfg: nav.NavConfig, ecfg: expert.ExpertConfig | None = None) -> Agent:
+    """The three baselines in one agent, the one that acts chosen at run time by ``params``
+    (an int32 index into :data:`BASELINES`, not batched), so every baseline runs one compiled
+    rollout (``lax.switch`` on an unbatched index stays a conditional under vmap: only the
+    chosen baseline is computed). Each branch is the corresponding single agent's ``act``."""
+    agents = (random_agent(cfg.long_horizon), forward_agent(), oracle_agent(cfg, ecfg))
+
+    def init(params, ep):  # noqa: ANN001, ANN202
+        return ep.free  # the oracle's carry; the others ignore it
+
+    def act(params, free, state, key):  # noqa: ANN001, ANN202
+        branches = [lambda f, s, k, a=a: a.act(None, f if a.name == "oracle" else (), s, k)[1] for a in agents]
+        probs = jax.lax.switch(jnp.clip(params, 0, len(agents) - 1), branches, free, state, key)
+        return free, probs, _no_attention(((1, 1, 1), (1, 1, 2)))
+
+    return Agent("baseline", init, act)
 
 
 def navigator_frame_inputs(frame, ncfg: NavigatorConfig) -> tuple[jax.Array, jax.Array]:  # noqa: ANN001

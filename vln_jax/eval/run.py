@@ -250,6 +250,22 @@ def slim_rollout(rollout: Callable) -> Callable:
     return run
 
 
+_RUNS: dict[tuple, tuple[nav.NavEnv, Callable]] = {}  # (env, slim rollout) per static setup, oldest first
+_RUNS_KEEP = 4
+
+
+def cached_slim_rollout(key: tuple, build: Callable[[], tuple[nav.NavEnv, Callable]]) -> tuple[nav.NavEnv, Callable]:
+    """(env, slim rollout) for ``key`` (everything the compiled program depends on: physics and
+    nav config incl. the mount, the policy's sha256, the agent's static config, decisions, attention
+    recording), built once per process: a second evaluation with the same setup (another baseline,
+    another checkpoint of one config) reuses the compiled program, without tracing it again."""
+    if key not in _RUNS:
+        _RUNS[key] = build()
+        while len(_RUNS) > _RUNS_KEEP:
+            _RUNS.pop(next(iter(_RUNS)))
+    return _RUNS[key]
+
+
 def _results(sl: Slim, gt_length: np.ndarray) -> list[dict[str, Any]]:
     """closed_loop.episode_results on the slim outputs (it reads only these fields)."""
     s0 = types.SimpleNamespace(distance=sl.d0, data=types.SimpleNamespace(qpos=sl.qpos0))
@@ -367,10 +383,13 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
             notes.append(f"{enc.num_truncated} instructions were truncated to language.max_len="
                          f"{ncfg.language.max_len} tokens.")
         agent = (cl.navigator_agent(ncfg, lh) if ncfg.memory == "none" else cl.memory_navigator_agent(ncfg, lh))
+        agent_key: tuple = ("navigator", ncfg, lh)
     else:
         ids, mask = E.dataset_tokens(eps)
-        agent = {"random": lambda: cl.random_agent(lh), "forward": cl.forward_agent,
-                 "oracle": lambda: cl.oracle_agent(nav_cfg, dcfg.expert)}[ecfg.agent]()
+        # one program for the three baselines (persistent cache: a second baseline run reuses it)
+        agent = cl.baseline_agent(nav_cfg, dcfg.expert)._replace(name=ecfg.agent)
+        params = jnp.int32(cl.BASELINES.index(ecfg.agent))
+        agent_key = ("baseline", dcfg.expert)
     houses = E.build_houses(dcfg, eps, log)
     tables = E.tables(houses, eps, dcfg.field_slots, ids, mask)
     gt_len = np.asarray([float(e.fields["gt_distances"][0]) for e in eps])
@@ -404,9 +423,13 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
     try:
         for mount in mounts:
             ncam = dataclasses.replace(nav_cfg, camera=dataclasses.replace(nav_cfg.camera, mount=mount))
-            env = nav.NavEnv(world, policy, ncam)
+
+            def build(ncam=ncam):  # noqa: ANN202
+                env = nav.NavEnv(world, policy, ncam)
+                return env, slim_rollout(cl.make_rollout(env, agent, record_attention=inline_att, decisions=n_dec))
+
+            env, run = cached_slim_rollout((dcfg.physics, ncam, policy_sha, agent_key, inline_att, n_dec), build)
             envs[mount] = env
-            run = slim_rollout(cl.make_rollout(env, agent, record_attention=inline_att, decisions=n_dec))
             t_m = time.perf_counter()
             first_s = None
             for bi, (idx, real) in enumerate(plan):
