@@ -107,7 +107,7 @@ def run_batch(args, cfg, pool, policy, ncfg, params, batch: int, partial=None) -
     keys = jax.random.split(key, batch)
     model = jax.jit(jax.vmap(lambda c, s, k: agent.act(params, c, s, k)[1]))
     phys = jax.jit(jax.vmap(lambda s: _strip(nav.step(env, s, jnp.int32(FORWARD))).data.qpos))
-    rend = jax.jit(jax.vmap(lambda s: nav.observe(env, s.data, s.scene)))
+    rend = jax.jit(jax.vmap(lambda s: nav.observe(env, s.data, s.scene, s.cam_offset)))
     lang = jax.jit(jax.vmap(lambda e: agent.init(params, e)[0]))
     for name, fn in (("model", lambda: model(carry, states, keys)), ("physics", lambda: phys(states)),
                      ("render", lambda: rend(states)), ("language", lambda: lang(ep))):

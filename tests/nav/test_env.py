@@ -14,7 +14,7 @@ from tests.helpers import standing_policy
 from vln_jax.config import CameraConfig, PhysicsConfig
 from vln_jax.nav import env as nav
 from vln_jax.nav.expert import FORWARD, STOP
-from vln_jax.world import physics
+from vln_jax.world import camera, physics, render
 
 CAM = CameraConfig(width=16, height=16)
 
@@ -30,9 +30,14 @@ def setup():
     world = physics.make_world(PhysicsConfig())
     envs = {lh: nav.NavEnv(world, standing_policy(), nav.NavConfig(long_horizon=lh, camera=CAM, max_control_steps=60))
             for lh in (False, True)}
-    fns = {lh: (jax.jit(lambda sc, fi, n, st, e=e: nav.reset(e, sc, fi, n, st)),
+    fns = {lh: (_with_mount(jax.jit(lambda sc, fi, n, st, cam, e=e: nav.reset(e, sc, fi, n, st, cam))),
                 jax.jit(lambda s, a, e=e: nav.step(e, s, a))) for lh, e in envs.items()}
     return scene, fields, near, far, fns
+
+
+def _with_mount(reset_jit):  # noqa: ANN001, ANN202
+    """The jitted reset with the camera offset an argument (default: the config's head mount)."""
+    return lambda sc, fi, n, st, cam=camera.mount_offset(CAM.mount): reset_jit(sc, fi, n, st, cam)
 
 
 def start(xy):
@@ -62,6 +67,21 @@ def test_budget_bookkeeping_and_frames(setup):
     d0 = float(s.distance)
     s2 = step(s, jnp.int32(FORWARD))  # a done env is frozen
     assert int(s2.control_steps) == 60 and float(s2.distance) == d0 and int(s2.actions) == 3
+
+
+def test_camera_mount_is_a_run_time_input(setup):
+    """reset(..., cam_offset) renders from that mount through the same compiled reset: the frame is
+    the renderer's at camera.camera_pose(trunk, mount), and it differs from the head's."""
+    scene, fields, near, far, fns = setup
+    reset, _ = fns[False]
+    head = reset(scene, fields, 1, start(far))
+    mast = reset(scene, fields, 1, start(far), camera.mount_offset("mast"))
+    np.testing.assert_array_equal(np.asarray(mast.cam_offset), camera.MOUNTS["mast"])
+    pos, quat = camera.camera_pose(mast.data.qpos[:3], mast.data.qpos[3:7], "mast")
+    want = jax.jit(render.render, static_argnums=3)(scene, pos, quat, CAM)
+    np.testing.assert_array_equal(np.asarray(mast.frame.depth), np.asarray(want.depth))
+    np.testing.assert_array_equal(np.asarray(mast.frame.rgb), np.asarray(want.rgb))
+    assert not np.array_equal(np.asarray(mast.frame.depth), np.asarray(head.frame.depth))
 
 
 def test_stop_ends_subtasks_in_long_horizon_mode(setup):

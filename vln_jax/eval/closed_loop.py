@@ -51,6 +51,7 @@ class EpisodeInputs(NamedTuple):
     start: jax.Array  # [3] float32 x, y (metres, world), yaw (rad)
     ids: jax.Array  # [L] int32 instruction tokens
     lang_mask: jax.Array  # [L] bool
+    cam_offset: jax.Array | None = None  # [3] float32 camera trunk-frame position (None: the env's mount)
 
 
 class StepRecord(NamedTuple):
@@ -197,7 +198,7 @@ def make_rollout(env: nav.NavEnv, agent: Agent, record_attention: bool = False,
     legal = _legal(env.cfg.long_horizon)
 
     def one(params, ep: EpisodeInputs, key: jax.Array):  # noqa: ANN202
-        s0 = nav.reset(env, ep.scene, ep.fields, ep.n_subtasks, ep.start)
+        s0 = nav.reset(env, ep.scene, ep.fields, ep.n_subtasks, ep.start, ep.cam_offset)
         c0 = agent.init(params, ep)
 
         def body(carry, k):  # noqa: ANN001, ANN202

@@ -131,6 +131,7 @@ class Tables(NamedTuple):
     start: jax.Array  # [N, 3] float32 x, y, yaw
     ids: jax.Array  # [N, L] int32 instruction tokens
     lang_mask: jax.Array  # [N, L] bool
+    cam_offset: jax.Array | None = None  # [N, 3] float32 camera trunk-frame position (None: the env's mount)
 
 
 def tables(houses: Houses, episodes: Sequence[S.Episode], field_slots: int, ids: np.ndarray,
@@ -160,7 +161,8 @@ def gather(t: Tables, idx: jax.Array) -> EpisodeInputs:
     h = t.house[idx]
     return EpisodeInputs(
         scene=jax.tree.map(lambda x: x[h], t.scenes), free=t.free[h], fields=t.fields[t.rows[idx]],
-        n_subtasks=t.n_subtasks[idx], start=t.start[idx], ids=t.ids[idx], lang_mask=t.lang_mask[idx])
+        n_subtasks=t.n_subtasks[idx], start=t.start[idx], ids=t.ids[idx], lang_mask=t.lang_mask[idx],
+        cam_offset=None if t.cam_offset is None else t.cam_offset[idx])
 
 
 def batches(n: int, b: int) -> list[tuple[np.ndarray, int]]:

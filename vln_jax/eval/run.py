@@ -44,6 +44,7 @@ from vln_jax.eval import episodes as E
 from vln_jax.eval import report as R
 from vln_jax.eval.episodes import EvalError
 from vln_jax.nav import env as nav
+from vln_jax.world import camera
 from vln_jax.world.scene_arrays import index as index_scene
 
 AGENTS = ("navigator", "random", "forward", "oracle")
@@ -393,9 +394,6 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
     houses = E.build_houses(dcfg, eps, log)
     tables = E.tables(houses, eps, dcfg.field_slots, ids, mask)
     gt_len = np.asarray([float(e.fields["gt_distances"][0]) for e in eps])
-    from vln_jax.world import physics
-
-    world = physics.make_world(dcfg.physics)
     os.makedirs(ecfg.out, exist_ok=True)
     # ---- rollouts ------------------------------------------------------------------------
     n = len(eps)
@@ -420,21 +418,25 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
     att_bytes = 4 * b * n_dec * sum(int(np.prod(sh)) for sh in agent.attention_shape)  # recorded per batch
     inline_att = want_att and att_bytes <= 64 * 2**20
     att_recs: dict[str, Any] = {}
+
+    def build():  # noqa: ANN202
+        from vln_jax.world import physics
+
+        env = nav.NavEnv(physics.make_world(dcfg.physics), policy, nav_cfg)
+        return env, slim_rollout(cl.make_rollout(env, agent, record_attention=inline_att, decisions=n_dec))
+
+    # one program for every mount: the camera offset is an input (EpisodeInputs.cam_offset)
+    base_env, run = cached_slim_rollout((dcfg.physics, nav_cfg, policy_sha, agent_key, inline_att, n_dec), build)
     try:
         for mount in mounts:
             ncam = dataclasses.replace(nav_cfg, camera=dataclasses.replace(nav_cfg.camera, mount=mount))
-
-            def build(ncam=ncam):  # noqa: ANN202
-                env = nav.NavEnv(world, policy, ncam)
-                return env, slim_rollout(cl.make_rollout(env, agent, record_attention=inline_att, decisions=n_dec))
-
-            env, run = cached_slim_rollout((dcfg.physics, ncam, policy_sha, agent_key, inline_att, n_dec), build)
-            envs[mount] = env
+            envs[mount] = base_env._replace(cfg=ncam)  # (its cfg names the mount for the figures)
+            tab_m = tables._replace(cam_offset=jnp.broadcast_to(camera.mount_offset(mount), (n, 3)))
             t_m = time.perf_counter()
             first_s = None
             for bi, (idx, real) in enumerate(plan):
                 t0 = time.perf_counter()
-                sl = jax.device_get(run(params, tables, jnp.asarray(idx), jax.random.fold_in(key, bi)))
+                sl = jax.device_get(run(params, tab_m, jnp.asarray(idx), jax.random.fold_in(key, bi)))
                 if first_s is None:
                     first_s = time.perf_counter() - t0
                 if inline_att and bi == 0:
@@ -515,6 +517,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
                 att = cl.make_rollout(envs[mount], agent, record_attention=True, decisions=n_dec)
                 idx = jnp.arange(k, dtype=jnp.int32)
                 _, _, recs = jax.device_get(att(params, E.gather(tables, idx), jax.random.key(ecfg.seed)))
+                # (no cam_offset in `tables`: the env's mount, envs[mount])
             os.makedirs(os.path.join(ecfg.out, "attention"), exist_ok=True)
             for j in range(k):
                 e = eps[j]

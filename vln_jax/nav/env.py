@@ -82,19 +82,27 @@ class NavState(NamedTuple):
     done: jax.Array  # [] bool
     success: jax.Array  # [] bool (3-action: arrived; long-horizon: every subtask succeeded)
     frame: render.Frame  # observation after the last action (rgb, depth, semantic)
+    cam_offset: jax.Array  # [3] float32 camera position in the trunk frame (camera.mount_offset)
 
 
 def trunk_tilt_cos(data: mjx.Data) -> jax.Array:
     return data.xmat[1][2, 2]  # z-axis of the trunk vs world z
 
 
-def observe(env: NavEnv, state_data: mjx.Data, scene: SceneArrays) -> render.Frame:
-    pos, quat = camera.camera_pose(state_data.qpos[:3], state_data.qpos[3:7], env.cfg.camera.mount)
+def observe(env: NavEnv, state_data: mjx.Data, scene: SceneArrays, cam_offset: jax.Array) -> render.Frame:
+    """The frame of the camera at ``cam_offset`` [3] (trunk frame) on the robot of ``state_data``."""
+    pos, quat = camera.camera_pose(state_data.qpos[:3], state_data.qpos[3:7], cam_offset)
     return render.render(scene, pos, quat, env.cfg.camera)
 
 
-def reset(env: NavEnv, scene: SceneArrays, fields: jax.Array, n_subtasks: jax.Array, start: jax.Array) -> NavState:
-    """start [3] (x, y, yaw); fields [MAX_SUBTASKS, G, G]; n_subtasks [] int32."""
+def reset(env: NavEnv, scene: SceneArrays, fields: jax.Array, n_subtasks: jax.Array, start: jax.Array,
+          cam_offset: jax.Array | None = None) -> NavState:
+    """start [3] (x, y, yaw); fields [MAX_SUBTASKS, G, G]; n_subtasks [] int32; cam_offset [3]:
+    the camera's trunk-frame position for this episode (default: ``env.cfg.camera.mount``'s; an
+    argument lets one compiled rollout render from any mount)."""
+    if cam_offset is None:
+        cam_offset = camera.mount_offset(env.cfg.camera.mount)
+    cam_offset = jnp.asarray(cam_offset, jnp.float32)
     data = physics.reset_data(env.world, start[:2], start[2])
     origin = geodesic.grid_origin(scene, env.cfg.geodesic)
     d = geodesic.geodesic_distance(fields[0], origin, start[:2], env.cfg.geodesic)
@@ -105,7 +113,7 @@ def reset(env: NavEnv, scene: SceneArrays, fields: jax.Array, n_subtasks: jax.Ar
         subtask_success=jnp.zeros(MAX_SUBTASKS, bool), subtask_ne=jnp.full(MAX_SUBTASKS, jnp.inf, jnp.float32),
         control_steps=jnp.int32(0), actions=jnp.int32(0), distance=d, min_distance=d,
         path_length=jnp.float32(0.0), collisions=jnp.int32(0), fell=jnp.bool_(False), done=jnp.bool_(False),
-        success=jnp.bool_(False), frame=observe(env, data, scene))
+        success=jnp.bool_(False), frame=observe(env, data, scene, cam_offset), cam_offset=cam_offset)
 
 
 def _house_contact(env: NavEnv, data: mjx.Data) -> jax.Array:
@@ -173,4 +181,4 @@ def step(env: NavEnv, state: NavState, action: jax.Array) -> NavState:
         path_length=state.path_length + jnp.where(frozen, 0.0, moved),
         collisions=state.collisions + touched.astype(jnp.int32), fell=state.fell | fell, done=done,
         success=state.success | success)
-    return new._replace(frame=observe(env, data, state.scene))
+    return new._replace(frame=observe(env, data, state.scene, state.cam_offset))

@@ -65,19 +65,26 @@ def rotate(mat: jax.Array, v: jax.Array) -> jax.Array:
     return v[..., 0:1] * mat[:, 0] + v[..., 1:2] * mat[:, 1] + v[..., 2:3] * mat[:, 2]  # [..., 3]
 
 
+def mount_offset(mount: str) -> jax.Array:
+    """[3] float32: the camera position of ``mount`` (a MOUNTS key) in the trunk frame, metres."""
+    if mount not in MOUNTS:
+        raise ValueError(f"camera.mount={mount!r}: must be one of {sorted(MOUNTS)}")
+    return jnp.asarray(MOUNTS[mount], jnp.float32)
+
+
 def camera_pose(
-    trunk_pos: jax.Array, trunk_quat_wxyz: jax.Array, mount: str
+    trunk_pos: jax.Array, trunk_quat_wxyz: jax.Array, mount: str | jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """World pose of the camera on the trunk.
 
-    trunk_pos: [3] metres, world frame; trunk_quat_wxyz: [4] trunk -> world; mount: a MOUNTS key.
+    trunk_pos: [3] metres, world frame; trunk_quat_wxyz: [4] trunk -> world; mount: a MOUNTS key,
+    or its trunk-frame offset [3] (:func:`mount_offset`; an array may be traced, so one compiled
+    program serves every mount).
     Returns (pos [3] metres world frame, quat_wxyz [4] camera -> world, normalised).
     """
-    if mount not in MOUNTS:
-        raise ValueError(f"camera.mount={mount!r}: must be one of {sorted(MOUNTS)}")
+    offset = mount_offset(mount) if isinstance(mount, str) else jnp.asarray(mount, jnp.float32)  # [3] trunk frame
     trunk_pos = jnp.asarray(trunk_pos, jnp.float32)  # [3]
     trunk_quat = jnp.asarray(trunk_quat_wxyz, jnp.float32)  # [4]
-    offset = jnp.asarray(MOUNTS[mount], jnp.float32)  # [3] trunk frame
     pos = trunk_pos + rotate(quat_to_mat(trunk_quat), offset)  # [3]
     quat = trunk_quat / jnp.linalg.norm(trunk_quat)  # [4]
     return pos, quat
