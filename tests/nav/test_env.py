@@ -37,7 +37,8 @@ def setup():
 
 def _with_mount(reset_jit):  # noqa: ANN001, ANN202
     """The jitted reset with the camera offset an argument (default: the config's head mount)."""
-    return lambda sc, fi, n, st, cam=camera.mount_offset(CAM.mount): reset_jit(sc, fi, n, st, cam)
+    head = camera.mount_offset(CAM.mount)
+    return lambda sc, fi, n, st, cam=head: reset_jit(sc, fi, n, st, cam)
 
 
 def start(xy):
