@@ -32,6 +32,8 @@ def test_smoke_training_writes_artefacts(tmp_path):
         listening[0] = False
     # brax's eval unroll is compiled once, not once for the initial and once for trained params
     assert compiled.count("jit(generate_eval_unroll)") <= 1, compiled
+    # and the eval env's reset is not compiled on its own (only the training envs' reset is)
+    assert compiled.count("jit(reset)") <= 1, compiled
     for name in ("policy.npz", "policy.config.json", "log.jsonl", "reward.png"):
         assert os.path.getsize(os.path.join(out, name)) > 0, name
     rows = [json.loads(line) for line in open(os.path.join(out, "log.jsonl"))]

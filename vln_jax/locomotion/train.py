@@ -139,7 +139,7 @@ def _patch_jax_for_brax() -> None:
 
 
 def _patch_brax_evaluator() -> None:
-    """Make brax's eval unroll compile once per run instead of twice.
+    """Make brax's eval unroll compile once per run instead of twice, and its eval env reset never.
 
     brax 0.14.2 calls ``Evaluator.run_evaluation`` first with the initial params (no sharding,
     a weak-typed ``std_eps``) and then with params sliced from the pmapped training state
@@ -161,6 +161,40 @@ def _patch_brax_evaluator() -> None:
 
     run_with_host_params._vln_host_params = True  # type: ignore[attr-defined]
     acting.Evaluator.run_evaluation = run_with_host_params
+
+    # Evaluator.__init__ compiles the eval env's reset (``jax.jit(eval_env.reset)(keys)``) only to
+    # get a state to donate to the eval unroll, which never reads it (the unroll resets itself).
+    # A zero state of the same shapes (jax.eval_shape: traced, not compiled) is that buffer, one
+    # full MJX reset compile less per run (~10 s on CPU).
+    init = acting.Evaluator.__init__
+
+    class _JitShim:
+        """``acting.jax`` during Evaluator.__init__: ``jit(reset)`` -> zeros of its output shapes."""
+
+        def __getattr__(self, name):  # noqa: ANN001, ANN204
+            return getattr(jax, name)
+
+        @staticmethod
+        def jit(fun, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN205
+            if args or kwargs or getattr(fun, "__name__", "") != "reset":
+                return jax.jit(fun, *args, **kwargs)
+
+            def zeros_state(*a):  # noqa: ANN002, ANN202
+                shapes = jax.eval_shape(fun, *a)
+                if any(jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) for x in jax.tree.leaves(shapes)):
+                    return jax.jit(fun)(*a)  # typed keys have no zeros: compile as brax does
+                return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+            return zeros_state
+
+    def init_without_reset_compile(self, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        real, acting.jax = acting.jax, _JitShim()
+        try:
+            init(self, *args, **kwargs)
+        finally:
+            acting.jax = real
+
+    acting.Evaluator.__init__ = init_without_reset_compile
 
 
 def train(cfg: LocomotionTrainConfig, out_dir: str, progress: bool = True,
