@@ -54,6 +54,7 @@ def test_baselines_run_and_record(setup, baseline_runs):
     assert np.all(a != expert.STOP), "3-action mode never stops"
     assert np.all(np.asarray(s_t.control_steps) == 20 * T)
     assert np.all(np.asarray(s_t.done)), "the step budget ends the episode"
+    assert s_t.frame.rgb.shape == (2,), "baselines do not look: no frame is rendered (blank_frame)"
     res = cl.episode_results(s0, s_t, recs, np.ones(2))
     assert res[0]["dist"].shape == (T + 1,) and res[0]["valid"].all()
     # the same program with index "forward": forward every decision

@@ -493,9 +493,7 @@ def _observe_chunked(scenes: SceneArrays, cp: jax.Array, cq: jax.Array, cam: C.C
 def _strip(s: nav.NavState) -> nav.NavState:
     """One env's state without its fields (gathered from the table when needed) and frame (the
     rollout renders itself), so the loop carries neither and XLA drops the env's own render."""
-    placeholder = render.Frame(rgb=jnp.zeros((), jnp.uint8), depth=jnp.zeros((), jnp.float32),
-                               semantic=jnp.zeros((), jnp.int32), valid=jnp.zeros((), bool))
-    return s._replace(fields=jnp.zeros((0,), jnp.float32), frame=placeholder)
+    return s._replace(fields=jnp.zeros((0,), jnp.float32), frame=nav.blank_frame())
 
 
 _ROLLOUTS: dict[tuple, tuple[physics.World, Callable]] = {}

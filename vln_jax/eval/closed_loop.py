@@ -12,9 +12,11 @@ An :class:`Agent` is a pair of pure functions closed over its static config:
 :func:`make_rollout` builds one jitted function ``(params, episodes, key) -> (final NavState,
 StepRecord)`` that vmaps a ``lax.scan`` over decisions across a batch of episodes (each in its
 own house). The greedy action (argmax of ``probs``) is taken; a finished episode is frozen by
-the env. Baselines: :func:`random_agent`, :func:`forward_agent`, :func:`oracle_agent` (the PD
-expert re-planning on the geodesic field), and :func:`baseline_agent`, all three behind one
-run-time index (one compile for every baseline).
+the env; an agent that does not look (``Agent.looks=False``: the baselines) gets no rendered
+frames (``nav.step(..., with_frame=False)``), which saves the renderer's compile and run time.
+Baselines: :func:`random_agent`, :func:`forward_agent`, :func:`oracle_agent` (the PD expert
+re-planning on the geodesic field), and :func:`baseline_agent`, all three behind one run-time
+index (one compile for every baseline).
 
 Navigator action indices map to env actions by :data:`NAVIGATOR_TO_ENV` (forward, left, right,
 then stop for 4-action checkpoints), the order of the training labels
@@ -73,6 +75,7 @@ class Agent(NamedTuple):
     init: Callable[[Any, EpisodeInputs], Any]
     act: Callable[[Any, Any, nav.NavState, jax.Array], tuple[Any, jax.Array, tuple[jax.Array, jax.Array]]]
     attention_shape: tuple[tuple[int, ...], tuple[int, ...]] = ((1, 1, 1), (1, 1, 2))
+    looks: bool = True  # reads state.frame; False: the rollout renders no frames (nav with_frame=False)
 
 
 def _legal(long_horizon: bool) -> jax.Array:
@@ -93,7 +96,7 @@ def random_agent(long_horizon: bool) -> Agent:
         onehot = jax.nn.one_hot(jnp.argmax(jnp.where(legal, u, -1.0)), NUM_ENV_ACTIONS)
         return carry, onehot, _no_attention(((1, 1, 1), (1, 1, 2)))
 
-    return Agent("random", lambda params, ep: (), act)
+    return Agent("random", lambda params, ep: (), act, looks=False)
 
 
 def forward_agent() -> Agent:
@@ -102,7 +105,7 @@ def forward_agent() -> Agent:
     def act(params, carry, state, key):  # noqa: ANN001, ANN202
         return carry, jax.nn.one_hot(expert.FORWARD, NUM_ENV_ACTIONS), _no_attention(((1, 1, 1), (1, 1, 2)))
 
-    return Agent("forward", lambda params, ep: (), act)
+    return Agent("forward", lambda params, ep: (), act, looks=False)
 
 
 def oracle_agent(cfg: nav.NavConfig, ecfg: expert.ExpertConfig | None = None) -> Agent:
@@ -118,7 +121,7 @@ def oracle_agent(cfg: nav.NavConfig, ecfg: expert.ExpertConfig | None = None) ->
                                  ecfg, cfg.geodesic, with_stop=cfg.long_horizon)
         return free, jax.nn.one_hot(a, NUM_ENV_ACTIONS), _no_attention(((1, 1, 1), (1, 1, 2)))
 
-    return Agent("oracle", init, act)
+    return Agent("oracle", init, act, looks=False)
 
 
 BASELINES = ("random", "forward", "oracle")  # baseline_agent's params: the index of one
@@ -139,7 +142,7 @@ def baseline_agent(cfg: nav.NavConfig, ecfg: expert.ExpertConfig | None = None) 
         probs = jax.lax.switch(jnp.clip(params, 0, len(agents) - 1), branches, free, state, key)
         return free, probs, _no_attention(((1, 1, 1), (1, 1, 2)))
 
-    return Agent("baseline", init, act)
+    return Agent("baseline", init, act, looks=False)
 
 
 def navigator_frame_inputs(frame, ncfg: NavigatorConfig) -> tuple[jax.Array, jax.Array]:  # noqa: ANN001
@@ -198,14 +201,14 @@ def make_rollout(env: nav.NavEnv, agent: Agent, record_attention: bool = False,
     legal = _legal(env.cfg.long_horizon)
 
     def one(params, ep: EpisodeInputs, key: jax.Array):  # noqa: ANN202
-        s0 = nav.reset(env, ep.scene, ep.fields, ep.n_subtasks, ep.start, ep.cam_offset)
+        s0 = nav.reset(env, ep.scene, ep.fields, ep.n_subtasks, ep.start, ep.cam_offset, with_frame=agent.looks)
         c0 = agent.init(params, ep)
 
         def body(carry, k):  # noqa: ANN001, ANN202
             s, c = carry
             c, probs, (w_lang, w_vis) = agent.act(params, c, s, k)
             a = jnp.argmax(jnp.where(legal, probs, -1.0)).astype(jnp.int32)
-            s2 = nav.step(env, s, a)
+            s2 = nav.step(env, s, a, with_frame=agent.looks)
             if not record_attention:
                 w_lang, w_vis = _no_attention(((1, 1, 1), (1, 1, 2)))
             rec = StepRecord(a, probs, s.done, s2.data.qpos[:3], s2.data.qpos[3:7], s2.distance, s2.subtask,

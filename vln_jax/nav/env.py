@@ -95,11 +95,18 @@ def observe(env: NavEnv, state_data: mjx.Data, scene: SceneArrays, cam_offset: j
     return render.render(scene, pos, quat, env.cfg.camera)
 
 
+def blank_frame() -> render.Frame:
+    """The frame of an env that does not render (``with_frame=False``): scalar zeros, no pixels."""
+    return render.Frame(rgb=jnp.zeros((), jnp.uint8), depth=jnp.zeros((), jnp.float32),
+                        semantic=jnp.zeros((), jnp.int32), valid=jnp.zeros((), bool))
+
+
 def reset(env: NavEnv, scene: SceneArrays, fields: jax.Array, n_subtasks: jax.Array, start: jax.Array,
-          cam_offset: jax.Array | None = None) -> NavState:
+          cam_offset: jax.Array | None = None, with_frame: bool = True) -> NavState:
     """start [3] (x, y, yaw); fields [MAX_SUBTASKS, G, G]; n_subtasks [] int32; cam_offset [3]:
     the camera's trunk-frame position for this episode (default: ``env.cfg.camera.mount``'s; an
-    argument lets one compiled rollout render from any mount)."""
+    argument lets one compiled rollout render from any mount). ``with_frame=False`` (static): no
+    frame is rendered (``blank_frame``), for agents that do not look (the baselines)."""
     if cam_offset is None:
         cam_offset = camera.mount_offset(env.cfg.camera.mount)
     cam_offset = jnp.asarray(cam_offset, jnp.float32)
@@ -113,7 +120,8 @@ def reset(env: NavEnv, scene: SceneArrays, fields: jax.Array, n_subtasks: jax.Ar
         subtask_success=jnp.zeros(MAX_SUBTASKS, bool), subtask_ne=jnp.full(MAX_SUBTASKS, jnp.inf, jnp.float32),
         control_steps=jnp.int32(0), actions=jnp.int32(0), distance=d, min_distance=d,
         path_length=jnp.float32(0.0), collisions=jnp.int32(0), fell=jnp.bool_(False), done=jnp.bool_(False),
-        success=jnp.bool_(False), frame=observe(env, data, scene, cam_offset), cam_offset=cam_offset)
+        success=jnp.bool_(False), frame=observe(env, data, scene, cam_offset) if with_frame else blank_frame(),
+        cam_offset=cam_offset)
 
 
 def _house_contact(env: NavEnv, data: mjx.Data) -> jax.Array:
@@ -124,9 +132,10 @@ def _house_contact(env: NavEnv, data: mjx.Data) -> jax.Array:
     return jnp.any(house & (c.dist < 1e-3))
 
 
-def step(env: NavEnv, state: NavState, action: jax.Array) -> NavState:
+def step(env: NavEnv, state: NavState, action: jax.Array, with_frame: bool = True) -> NavState:
     """One discrete action (int32 id, expert.STOP/FORWARD/LEFT/RIGHT) for one env. A done env
-    does not move (its state is returned unchanged but for the frame)."""
+    does not move (its state is returned unchanged but for the frame). ``with_frame=False``
+    (static): no frame is rendered (``blank_frame``)."""
     cfg = env.cfg
     cmd = jnp.asarray(COMMANDS, jnp.float32)[action]  # [3]
     is_stop = cfg.long_horizon & (action == STOP)
@@ -181,4 +190,4 @@ def step(env: NavEnv, state: NavState, action: jax.Array) -> NavState:
         path_length=state.path_length + jnp.where(frozen, 0.0, moved),
         collisions=state.collisions + touched.astype(jnp.int32), fell=state.fell | fell, done=done,
         success=state.success | success)
-    return new._replace(frame=observe(env, data, state.scene, state.cam_offset))
+    return new._replace(frame=observe(env, data, state.scene, state.cam_offset) if with_frame else blank_frame())
