@@ -257,9 +257,11 @@ _RUNS_KEEP = 4
 
 def cached_slim_rollout(key: tuple, build: Callable[[], tuple[nav.NavEnv, Callable]]) -> tuple[nav.NavEnv, Callable]:
     """(env, slim rollout) for ``key`` (everything the compiled program depends on: physics and
-    nav config incl. the mount, the policy's sha256, the agent's static config, decisions, attention
-    recording), built once per process: a second evaluation with the same setup (another baseline,
-    another checkpoint of one config) reuses the compiled program, without tracing it again."""
+    nav config, the policy's sha256, the agent's static config, decisions, attention recording;
+    not the mount, an input), built once per process: a second evaluation with the same setup
+    (another baseline, another checkpoint of one config) reuses the compiled program without
+    tracing it again. (The persistent cache alone does not: a program lowered a second time in
+    one process can number its private functions differently, which changes its cache key.)"""
     if key not in _RUNS:
         _RUNS[key] = build()
         while len(_RUNS) > _RUNS_KEEP:
@@ -387,7 +389,8 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
         agent_key: tuple = ("navigator", ncfg, lh)
     else:
         ids, mask = E.dataset_tokens(eps)
-        # one program for the three baselines (persistent cache: a second baseline run reuses it)
+        # one program for the three baselines: a second baseline in this process reuses it
+        # (cached_slim_rollout); a later process finds it in the persistent compilation cache
         agent = cl.baseline_agent(nav_cfg, dcfg.expert)._replace(name=ecfg.agent)
         params = jnp.int32(cl.BASELINES.index(ecfg.agent))
         agent_key = ("baseline", dcfg.expert)
