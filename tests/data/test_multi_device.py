@@ -1,10 +1,11 @@
 """Device-parallel generation (vln_jax.data.multi_device) on CPU with forced host devices, each
 run in a subprocess (XLA_FLAGS must be set before JAX starts). The shared tiny R2R config of
 tests/helpers.py with 10 episodes (16x16 frames stored, 2 envs and 4 attempts per chunk per
-device, standing policy, tasks within the success distance). Invariants: valid shards with global chunk names, the manifest verifies, the
-episode count is right, the same seed gives the same dataset twice and after a kill + resume,
-a chunk gives the same numbers on either device, and 2 devices give the very dataset
-(dataset_hash) that plain generate.generate gives on one device."""
+device, standing policy, tasks within the success distance). Invariants: valid shards with
+global chunk names, the manifest verifies, the episode count is right, the same seed gives the
+same dataset twice and after a kill + resume, a chunk gives the same numbers on either device,
+and 2 devices give the very dataset (dataset_hash) that plain generate.generate gives on one
+device."""
 
 import json
 import os

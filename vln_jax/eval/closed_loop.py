@@ -132,14 +132,16 @@ def baseline_agent(cfg: nav.NavConfig, ecfg: expert.ExpertConfig | None = None) 
     (an int32 index into :data:`BASELINES`, not batched), so every baseline runs one compiled
     rollout (``lax.switch`` on an unbatched index stays a conditional under vmap: only the
     chosen baseline is computed). Each branch is the corresponding single agent's ``act``."""
-    agents = (random_agent(cfg.long_horizon), forward_agent(), oracle_agent(cfg, ecfg))
+    rnd, fwd, orc = random_agent(cfg.long_horizon), forward_agent(), oracle_agent(cfg, ecfg)
+    branches = (lambda free, s, k: rnd.act(None, (), s, k)[1],  # BASELINES order
+                lambda free, s, k: fwd.act(None, (), s, k)[1],
+                lambda free, s, k: orc.act(None, free, s, k)[1])
 
     def init(params, ep):  # noqa: ANN001, ANN202
         return ep.free  # the oracle's carry; the others ignore it
 
     def act(params, free, state, key):  # noqa: ANN001, ANN202
-        branches = [lambda f, s, k, a=a: a.act(None, f if a.name == "oracle" else (), s, k)[1] for a in agents]
-        probs = jax.lax.switch(jnp.clip(params, 0, len(agents) - 1), branches, free, state, key)
+        probs = jax.lax.switch(jnp.clip(params, 0, len(branches) - 1), branches, free, state, key)
         return free, probs, _no_attention(((1, 1, 1), (1, 1, 2)))
 
     return Agent("baseline", init, act, looks=False)
