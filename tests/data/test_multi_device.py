@@ -4,8 +4,8 @@ tests/helpers.py with 10 episodes (16x16 frames stored, 2 envs and 4 attempts pe
 device, standing policy, tasks within the success distance). Invariants: valid shards with
 global chunk names, the manifest verifies, the episode count is right, the same seed gives the
 same dataset twice and after a kill + resume, a chunk gives the same numbers on either device,
-and 2 devices give the very dataset (dataset_hash) that plain generate.generate gives on one
-device."""
+and 2 devices give the episodes that plain generate.generate gives on one device (discrete fields
+and frames equal, floats within 1e-5)."""
 
 import json
 import os
@@ -110,13 +110,36 @@ def test_two_devices_valid_shards_deterministic_resumable(two):
 
 
 def test_one_device_generate_equals_two_devices(two, tmp_path):
-    from vln_jax.data import generate as G
+    """Plain generate.generate on the one device of this (test) process gives the episodes the
+    2-device run gave: every integer, boolean and uint8 field (actions, outcomes, RGB) equal,
+    float fields within 1e-5. Not the byte-identical dataset: the two are different XLA
+    programs, and on some CPUs (AMD EPYC, 2026-12-17; it was bit-identical on the CPUs before)
+    their float rounding differs by ulps (FMA contraction): poses by <= 2.4e-7 m, depth by
+    <= 4.7e-6 m over these 100-control-step episodes."""
+    import numpy as np
 
-    _, r2 = two
-    # plain generate.generate on the one device of this (test) process
-    single = G.generate(config(), str(tmp_path / "single"), G.standing_policy(), progress=False,
-                        log=lambda *_: None).dataset_hash()
-    assert single == r2["hashes"][0], "plain generate() on 1 device and 2-device generation differ"
+    from vln_jax.data import generate as G
+    from vln_jax.data import shards as S
+
+    out, _ = two
+    root = str(tmp_path / "single")
+    G.generate(config(), root, G.standing_policy(), progress=False, log=lambda *_: None)
+    one, e1 = S.load_dataset(root, images=True)
+    two_dev, e2 = S.load_dataset(os.path.join(out, "a"), images=True)
+    assert not e1 and not e2 and [e.index for e in one] == [e.index for e in two_dev]
+    for a, b in zip(one, two_dev):
+        assert a.meta == b.meta, f"episode {a.index}: meta differs"
+        for part in ("fields", "steps", "images"):
+            pa, pb = getattr(a, part), getattr(b, part)
+            assert sorted(pa) == sorted(pb), (a.index, part)
+            for k in pa:
+                x, y = np.asarray(pa[k]), np.asarray(pb[k])
+                where = f"episode {a.index} {part}/{k}: 1 device and 2 devices differ"
+                assert x.dtype == y.dtype and x.shape == y.shape, where
+                if x.dtype.kind == "f":
+                    np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-5, err_msg=where)
+                else:
+                    assert np.array_equal(x, y), where
 
 
 def test_layout_helpers():

@@ -16,9 +16,11 @@ tokens and shard files), so:
 - on one process the shard of chunk ``k`` is ``shard_name(k)`` (a global counter: no two devices
   write the same name), the manifest is ``generate.generate``'s, committed in chunk order after
   every shard, and the dataset is the same for any device count whenever one chunk's rollout
-  gives the same numbers on every device (tested on CPU with 1 vs 2 forced host devices:
-  identical ``dataset_hash``); a run killed at any point resumes with any device count, or
-  with ``generate.generate``;
+  gives the same numbers on every device (tested on CPU with 1 vs 2 forced host devices: the
+  same actions, outcomes and RGB, floats equal to ulps: the sharded rollout is another XLA
+  program, whose float rounding can differ from ``generate.generate``'s on some CPUs, so
+  ``dataset_hash`` is equal only within one device count); a run killed at any point resumes
+  with any device count, or with ``generate.generate``;
 - the host work of a group (task sampling of the next group while the devices roll out,
   instruction writing and shard writing of this one) is serial Python: with many fast devices
   it can become the bottleneck (the scaling benchmark reports ``host_s`` beside ``wall_s``).
