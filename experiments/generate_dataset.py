@@ -12,7 +12,9 @@ same --out resumes a killed run; an --out holding a different dataset is refused
 Writes DIR/manifest.json, config.json, vocab.txt, shard_*.npz, stats.json, stats.png and the
 exports (DIR/go2_matterport/, DIR/vlnce/episodes.json.gz).
 ``--devices N|all``: one chunk per local device at a time (``vln_jax.data.multi_device``;
---batch and --chunk stay per device, the dataset is the same as with one device).
+--batch and --chunk stay per device, the same episodes as with one device:
+actions, outcomes and RGB equal, float fields equal to a few ulps, as the sharded rollout is another XLA
+program).
 """
 
 from __future__ import annotations
