@@ -30,9 +30,8 @@ def setup():
     world = physics.make_world(PhysicsConfig())
     envs = {lh: nav.NavEnv(world, standing_policy(), nav.NavConfig(long_horizon=lh, camera=CAM, max_control_steps=60))
             for lh in (False, True)}
-    # the long-horizon programs render no frame (their test reads none): ~10 s less to compile
-    fns = {lh: (_with_mount(jax.jit(lambda sc, fi, n, st, cam, e=e, f=not lh: nav.reset(e, sc, fi, n, st, cam, f))),
-                jax.jit(lambda s, a, e=e, f=not lh: nav.step(e, s, a, with_frame=f))) for lh, e in envs.items()}
+    fns = {lh: (_with_mount(jax.jit(lambda sc, fi, n, st, cam, e=e: nav.reset(e, sc, fi, n, st, cam))),
+                jax.jit(lambda s, a, e=e: nav.step(e, s, a))) for lh, e in envs.items()}
     return scene, fields, near, far, fns
 
 
