@@ -9,7 +9,8 @@
   dropout -> one visual token per step. All B*T frames go through the CNNs at once.
 - Fusion: LXRT layers on [state; visual] (cross-attention to the language tokens, self-attention,
   FFN, post-LN each), the new state carried to the next step by a Python loop over T;
-  pooler (dense + tanh) -> action head.
+  pooler (dense + tanh) -> action head. The language keys / values of every cross-attention
+  are projected once per episode, as the JAX navigator does (``lxrt.language_kv``).
 - Dropout only on the visual token (the JAX navigator runs BERT deterministically).
 
 Attention uses ``F.scaled_dot_product_attention`` (PyTorch's fused kernels). The training step
@@ -34,13 +35,20 @@ class MHA(nn.Module):
         self.h = heads
         self.q, self.k, self.v, self.o = (nn.Linear(d, d) for _ in range(4))
 
-    def forward(self, xq: torch.Tensor, xkv: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        b, lq, d = xq.shape  # xq [B, Lq, D], xkv [B, Lk, D], mask [B, Lk] bool
-        lk = xkv.shape[1]
+    def project_kv(self, xkv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """xkv [B, Lk, D] -> (k, v), each [B, nh, Lk, dh]."""
+        b, lk, d = xkv.shape
+        dh = d // self.h
+        k = self.k(xkv).view(b, lk, self.h, dh).transpose(1, 2)
+        v = self.v(xkv).view(b, lk, self.h, dh).transpose(1, 2)
+        return k, v
+
+    def forward(self, xq: torch.Tensor, xkv: torch.Tensor | None, mask: torch.Tensor | None,
+                kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        b, lq, d = xq.shape  # xq [B, Lq, D], xkv [B, Lk, D] (or kv projected), mask [B, Lk] bool
         dh = d // self.h
         q = self.q(xq).view(b, lq, self.h, dh).transpose(1, 2)  # [B, nh, Lq, dh]
-        k = self.k(xkv).view(b, lk, self.h, dh).transpose(1, 2)  # [B, nh, Lk, dh]
-        v = self.v(xkv).view(b, lk, self.h, dh).transpose(1, 2)
+        k, v = self.project_kv(xkv) if kv is None else kv  # [B, nh, Lk, dh] each
         am = None if mask is None else mask[:, None, None, :]  # [B, 1, 1, Lk]
         ctx = F.scaled_dot_product_attention(q, k, v, attn_mask=am)  # [B, nh, Lq, dh]
         return self.o(ctx.transpose(1, 2).reshape(b, lq, d))
@@ -151,8 +159,9 @@ class LxrtLayer(nn.Module):
         self.ln_c, self.ln_s, self.ln_f = (nn.LayerNorm(d, eps=eps) for _ in range(3))
         self.fc1, self.fc2 = nn.Linear(d, inter), nn.Linear(inter, d)
 
-    def forward(self, x: torch.Tensor, lang: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        x = self.ln_c(x + self.cross(x, lang, mask))
+    def forward(self, x: torch.Tensor, lang_kv: tuple[torch.Tensor, torch.Tensor],
+                mask: torch.Tensor) -> torch.Tensor:
+        x = self.ln_c(x + self.cross(x, None, mask, kv=lang_kv))
         x = self.ln_s(x + self.self_attn(x, x, None))
         return self.ln_f(x + self.fc2(F.gelu(self.fc1(x))))
 
@@ -171,10 +180,14 @@ class Step(nn.Module):
         self.pooler = nn.Linear(d, d)
         self.head = nn.Linear(d, cfg.num_actions)
 
-    def forward(self, state, visual, lang, mask):
+    def language_kv(self, lang: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """lang [B, L, H] -> per layer the cross-attention (k, v) [B, nh, L, dh], once per episode."""
+        return [layer.cross.project_kv(lang) for layer in self.layers]
+
+    def forward(self, state, visual, lang_kv, mask):
         x = torch.stack([state, visual], dim=1)  # [B, 2, H]
-        for layer in self.layers:
-            x = layer(x, lang, mask)
+        for layer, kv in zip(self.layers, lang_kv, strict=True):
+            x = layer(x, kv, mask)
         s = x[:, 0]
         return s, self.head(torch.tanh(self.pooler(s)))
 
@@ -199,9 +212,10 @@ class Navigator(nn.Module):
         b, t = rgb.shape[:2]
         lang = self.bert(ids, mask)  # [B, L, H]
         vis = self.vision(rgb.flatten(0, 1), depth.flatten(0, 1)).view(b, t, -1)  # [B, T, H]
+        lang_kv = self.step.language_kv(lang)
         state, out = lang[:, 0], []
         for i in range(t):
-            state, logits = self.step(state, vis[:, i], lang, mask)
+            state, logits = self.step(state, vis[:, i], lang_kv, mask)
             out.append(logits)
         return torch.stack(out, dim=1)
 

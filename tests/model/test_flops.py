@@ -34,9 +34,16 @@ def test_hand_computed_paper_counts():
     assert f["resnet"] == 64 * 3_627_122_688 and f["language"] == 9 * 1_152_122_880
     assert f["forward"] == f["language"] + f["resnet"] + f["depth"] + f["fusion"]
     assert f["train"] == 3 * f["forward"]
-    # ResNet is ~3/4 of a paper-preset step; the per-step LXRT (language K/V re-projected each
-    # step and layer) is most of the rest
-    assert 0.7 < f["resnet"] / f["forward"] < 0.8
+    # the language K/V of the 4 LXRT cross-attentions, once per episode: 4 * 2 * 80 * 768 * 768 * 2
+    assert flops.lxrt_language_kv_flops(80, 768, 4) == 754_974_720
+    # one LXRT step without them, per layer: cross Q/O 2 * 2 * 2 * 768^2 = 4_718_592, scores +
+    # context 2 * 2 * 2 * 80 * 768 = 491_520; self Q/K/V/O 4 * 2 * 768^2 * 2 = 9_437_184, scores +
+    # context 2 * 2 * 2 * 2 * 768 = 12_288; FFN 2 * 2 * 2 * 768 * 3072 = 18_874_368
+    assert flops.lxrt_step_flops(80, 768, 3072, 4) == 4 * (4_718_592 + 491_520 + 9_437_184 + 12_288
+                                                           + 18_874_368)
+    # ResNet is ~9/10 of a paper-preset episode (projecting the language K/V at every step
+    # instead would add 64 * 755 M, 19% of the forward)
+    assert 0.88 < f["resnet"] / f["forward"] < 0.92
 
 
 def test_matches_xla_cost_analysis_small():

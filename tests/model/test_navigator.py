@@ -54,9 +54,13 @@ def test_scan_equals_manual_recurrence(model):
     out = apply(params, ids, mask, rgb, depth)
     lang = nav.encode_language(params, ids, mask, CFG)
     vis = nav.visual_tokens(params, rgb, depth, CFG)
+    lang_kv = nav.lxrt.language_kv(params["lxrt"], lang)  # apply projects the language K/V once
     state = lang[0]
     for t in range(T):
-        state, logits, _ = nav.step(params, state, vis[t], lang, mask)
+        with_kv = nav.step(params, state, vis[t], lang, mask, lang_kv)
+        state, logits, w = nav.step(params, state, vis[t], lang, mask)  # projects them itself
+        for got, want in zip(jax.tree.leaves(with_kv), jax.tree.leaves((state, logits, w)), strict=True):
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(np.asarray(logits), np.asarray(out.logits[t]), rtol=1e-4, atol=1e-5)
 
 

@@ -2,8 +2,9 @@
 
 Only matmuls and convolutions are counted, at 2 FLOPs per multiply-add; norms, activations,
 softmax and the optimiser are left out (a few percent at the paper sizes). The counts follow
-what :mod:`vln_jax.model.navigator` computes, including the language keys / values that every
-LXRT cross-attention projects again at every step (``nn.attention`` projects ``x_kv`` itself).
+what :mod:`vln_jax.model.navigator` computes: the language keys / values of every LXRT
+cross-attention are projected once per episode (``lxrt.language_kv``, counted in ``fusion``),
+not at every step.
 
 Per episode of T steps (B episodes per batch multiply everything by B):
 
@@ -69,13 +70,20 @@ def bert_flops(length: int, hidden: int, intermediate: int, layers: int) -> int:
 
 
 def lxrt_step_flops(length: int, hidden: int, intermediate: int, layers: int) -> int:
-    """One step: [state; visual] (2 tokens) cross-attend to L language tokens, self-attend, FFN."""
+    """One step: [state; visual] (2 tokens) cross-attend to L language tokens (their keys /
+    values already projected, :func:`lxrt_language_kv_flops`), self-attend, FFN."""
     per_layer = (
-        attention_flops(2, length, hidden)
+        attention_flops(2, length, hidden) - 2 * 2 * length * hidden * hidden
         + attention_flops(2, 2, hidden)
         + 2 * 2 * 2 * hidden * intermediate
     )
     return layers * per_layer
+
+
+def lxrt_language_kv_flops(length: int, hidden: int, layers: int) -> int:
+    """Once per episode: every LXRT layer's cross-attention key and value projections of the L
+    language tokens."""
+    return layers * 2 * 2 * length * hidden * hidden
 
 
 def navigator_flops(cfg, steps: int) -> dict[str, int]:
@@ -93,7 +101,7 @@ def navigator_flops(cfg, steps: int) -> dict[str, int]:
         "language": bert_flops(lc.max_len, h, lc.intermediate_size, lc.num_layers),
         "resnet": steps * resnet_flops(vc),
         "depth": steps * depth_flops(vc),
-        "fusion": steps * fusion_step,
+        "fusion": steps * fusion_step + lxrt_language_kv_flops(lc.max_len, h, cfg.lxrt_layers),
     }
     out["forward"] = sum(out.values())
     out["train"] = 3 * out["forward"]

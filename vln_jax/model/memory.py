@@ -168,15 +168,16 @@ def short_push(mem: ShortTermMemory, token: jax.Array, probs: jax.Array) -> Shor
 
 
 def lxrt_layer(p: Params, x: jax.Array, lang: jax.Array, lang_mask: jax.Array, mem: jax.Array,
-               mem_mask: jax.Array, eps: float = nn.BERT_LN_EPS
+               mem_mask: jax.Array, eps: float = nn.BERT_LN_EPS, kv: tuple[jax.Array, jax.Array] | None = None
                ) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
     """x [2, H], lang [L, H], mem [M, H], mem_mask [M] bool -> (x [2, H], (cross weights
-    [nh, 2, L], self weights [nh, 2, 2+M] over [state, visual, memory]))."""
-    c, w_cross = nn.attention(p["cross"], x, lang, lang_mask, return_attention=True)
+    [nh, 2, L], self weights [nh, 2, 2+M] over [state, visual, memory])). ``kv``: this layer's
+    projected language (k, v) [L, nh, dh] each (:func:`vln_jax.model.lxrt.language_kv`)."""
+    c, w_cross = nn.attention(p["cross"], x, lang, lang_mask, return_attention=True, kv=kv)
     x = nn.layer_norm(p["cross_norm"], x + c, eps)
-    kv = jnp.concatenate([x, mem.astype(x.dtype)])  # [2+M, H]
-    kv_mask = jnp.concatenate([jnp.ones((x.shape[0],), bool), mem_mask])  # [2+M]
-    s, w_self = nn.attention(p["self"], x, kv, kv_mask, return_attention=True)
+    mem_kv = jnp.concatenate([x, mem.astype(x.dtype)])  # [2+M, H]
+    mem_kv_mask = jnp.concatenate([jnp.ones((x.shape[0],), bool), mem_mask])  # [2+M]
+    s, w_self = nn.attention(p["self"], x, mem_kv, mem_kv_mask, return_attention=True)
     x = nn.layer_norm(p["self_norm"], x + s, eps)
     f = nn.dense(p["ffn_out"], nn.gelu(nn.dense(p["ffn_in"], x)))
     x = nn.layer_norm(p["ffn_norm"], x + f, eps)
@@ -184,13 +185,16 @@ def lxrt_layer(p: Params, x: jax.Array, lang: jax.Array, lang_mask: jax.Array, m
 
 
 def lxrt_apply(params: Params, x: jax.Array, lang: jax.Array, lang_mask: jax.Array, mem: jax.Array,
-               mem_mask: jax.Array) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
-    """All (stacked) LXRT layers: x [2, H] -> x [2, H], weights ([N, nh, 2, L], [N, nh, 2, 2+M])."""
+               mem_mask: jax.Array, kv: tuple[jax.Array, jax.Array] | None = None
+               ) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+    """All (stacked) LXRT layers: x [2, H] -> x [2, H], weights ([N, nh, 2, L], [N, nh, 2, 2+M]).
+    ``kv``: the stacked language (k, v) [N, L, nh, dh] of :func:`vln_jax.model.lxrt.language_kv`."""
 
-    def body(h, p):
-        return lxrt_layer(p, h, lang, lang_mask, mem, mem_mask)
+    def body(h, p_kv):
+        p, kv_layer = p_kv
+        return lxrt_layer(p, h, lang, lang_mask, mem, mem_mask, kv=kv_layer)
 
-    return jax.lax.scan(body, x, params)
+    return jax.lax.scan(body, x, (params, kv))
 
 
 # ---------------------------------------------------------------------------------------------

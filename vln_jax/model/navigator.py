@@ -5,7 +5,10 @@ language [CLS]. Per step t: ResNet-18(rgb_t) [512] and the depth CNN(depth_t) [5
 concatenated [1024] -> Linear -> LayerNorm (-> dropout) -> one visual token [H]; 4 LXRT layers
 update [state; visual] against the (fixed) language tokens; the updated state is carried to the
 next step; pooler (dense + tanh) on the state -> linear action head -> logits [A].
-The vision encoders run on all T frames at once (vmap), the recurrence is a ``lax.scan``.
+The vision encoders run on all T frames at once (vmap), the recurrence is a ``lax.scan``; the
+LXRT cross-attention keys / values of the language are projected once per episode
+(:func:`vln_jax.model.lxrt.language_kv`), not at every step. The stepwise API (:func:`step`,
+:func:`memory_step`) takes them as ``lang_kv`` or, without it, projects them itself.
 
 Mixed precision: ``NavigatorConfig.compute_dtype="bfloat16"`` casts every matrix (leaves named
 ``kernel``) to bf16 inside :func:`apply`, so dense / attention / conv matmuls run in bf16 with
@@ -194,11 +197,14 @@ def visual_tokens(params: Params, rgb: jax.Array, depth: jax.Array, cfg: Navigat
     return nn.dropout(key, v, cfg.visual_dropout, deterministic)
 
 
-def step(params: Params, state: jax.Array, visual: jax.Array, lang: jax.Array, lang_mask: jax.Array
+def step(params: Params, state: jax.Array, visual: jax.Array, lang: jax.Array, lang_mask: jax.Array,
+         lang_kv: tuple[jax.Array, jax.Array] | None = None
          ) -> tuple[jax.Array, jax.Array, tuple[jax.Array, jax.Array]]:
-    """One recurrent step: state [H], visual [H] -> (new state [H], logits [A], weights)."""
+    """One recurrent step: state [H], visual [H] -> (new state [H], logits [A], weights).
+    ``lang_kv``: :func:`lxrt.language_kv` of ``lang``, projected once per episode (None: this
+    step projects the language keys / values itself; same result)."""
     x = jnp.stack([state, visual])  # [2, H]
-    x, (w_cross, w_self) = lxrt.apply(params["lxrt"], x, lang, lang_mask)
+    x, (w_cross, w_self) = lxrt.apply(params["lxrt"], x, lang, lang_mask, kv=lang_kv)
     new_state = x[0]
     pooled = jnp.tanh(nn.dense(params["pooler"], new_state))  # [H]
     logits = nn.dense(params["head"], pooled)  # [A]
@@ -223,9 +229,10 @@ def apply(params: Params, ids: jax.Array, mask: jax.Array, rgb: jax.Array, depth
     vis = visual_tokens(params, rgb, depth, cfg, deterministic=deterministic, key=key)  # [T, H]
     if cfg.memory != "none":
         return recur(params, lang, mask, vis, cfg, bank=bank, return_attention=return_attention)
+    lang_kv = lxrt.language_kv(params["lxrt"], lang)  # ([N, L, nh, dh], [N, L, nh, dh])
 
     def body(state, v):
-        new_state, logits, w = step(params, state, v, lang, mask)
+        new_state, logits, w = step(params, state, v, lang, mask, lang_kv)
         return new_state, (logits, new_state, w)
 
     _, (logits, states, (w_lang, w_vis)) = jax.lax.scan(body, lang[0], vis)
@@ -266,14 +273,15 @@ def _check_bank(bank: memory.Bank | None, cfg: NavigatorConfig) -> None:
 
 
 def memory_step(params: Params, carry: Carry, visual: jax.Array, lang: jax.Array,
-                lang_mask: jax.Array, cfg: NavigatorConfig, bank: memory.Bank | None = None
+                lang_mask: jax.Array, cfg: NavigatorConfig, bank: memory.Bank | None = None,
+                lang_kv: tuple[jax.Array, jax.Array] | None = None
                 ) -> tuple[Carry, jax.Array, tuple[jax.Array, jax.Array]]:
     """One step of any variant: visual [H] -> (carry, logits [A], (lang weights [N, nh, L],
     self weights [N, nh, 2 (+ short_size)])). ``params`` are the compute params
-    (:func:`compute_params`). ``memory="none"`` is exactly :func:`step`."""
+    (:func:`compute_params`). ``memory="none"`` is exactly :func:`step`; ``lang_kv`` as there."""
     _check_bank(bank, cfg)
     if cfg.memory == "none":
-        state, logits, w = step(params, carry.state, visual, lang, lang_mask)
+        state, logits, w = step(params, carry.state, visual, lang, lang_mask, lang_kv)
         return Carry(state, None, None), logits, w
     mc = cfg.memory_cfg
     state, short, topo = carry
@@ -283,9 +291,9 @@ def memory_step(params: Params, carry: Carry, visual: jax.Array, lang: jax.Array
     x = jnp.stack([state, visual])  # [2, H]
     if short is not None:
         x, (w_cross, w_self) = memory.lxrt_apply(params["lxrt"], x, lang, lang_mask, short.tokens,
-                                                 memory.short_mask(short))
+                                                 memory.short_mask(short), kv=lang_kv)
     else:
-        x, (w_cross, w_self) = lxrt.apply(params["lxrt"], x, lang, lang_mask)
+        x, (w_cross, w_self) = lxrt.apply(params["lxrt"], x, lang, lang_mask, kv=lang_kv)
     new_state = x[0]
     pooled = jnp.tanh(nn.dense(params["pooler"], new_state))  # [H]
     logits = nn.dense(params["head"], pooled)  # [A]
@@ -304,9 +312,10 @@ def recur(params: Params, lang: jax.Array, mask: jax.Array, vis: jax.Array, cfg:
     mask [L], vis [T, H] -> :class:`Outputs`, a ``lax.scan`` of :func:`memory_step` (any
     variant; the memory variants of :func:`apply` are exactly this)."""
     _check_bank(bank, cfg)
+    lang_kv = lxrt.language_kv(params["lxrt"], lang)  # ([N, L, nh, dh], [N, L, nh, dh])
 
     def body(carry, v):
-        carry, logits, w = memory_step(params, carry, v, lang, mask, cfg, bank)
+        carry, logits, w = memory_step(params, carry, v, lang, mask, cfg, bank, lang_kv)
         return carry, (logits, carry.state, w)
 
     _, (logits, states, (w_lang, w_vis)) = jax.lax.scan(body, init_carry(lang, cfg), vis)

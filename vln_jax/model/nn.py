@@ -191,32 +191,41 @@ def _project(p: Params, x: jax.Array) -> jax.Array:
     return matmul_einsum("...ld,dhk->...lhk", x, kernel, kernel.dtype) + bias  # [..., L, nh, dh]
 
 
+def project_kv(params: Params, x_kv: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The key / value projections of :func:`attention`: ``x_kv [..., Lk, D_kv]`` -> ``(k, v)``,
+    each ``[..., Lk, nh, dh]``. Keys / values that do not change between calls (the navigator's
+    language tokens) are projected once and passed to :func:`attention` as ``kv``."""
+    return _project(params["key"], x_kv), _project(params["value"], x_kv)
+
+
 def attention(
     params: Params,
     x_q: jax.Array,
-    x_kv: jax.Array,
+    x_kv: jax.Array | None,
     key_mask: jax.Array | None = None,
     *,
     dropout_rate: float = 0.0,
     deterministic: bool = True,
     key: jax.Array | None = None,
     return_attention: bool = False,
+    kv: tuple[jax.Array, jax.Array] | None = None,
 ) -> jax.Array | tuple[jax.Array, jax.Array]:
     """Scaled dot-product multi-head attention (BERT / ``torch.nn.MultiheadAttention``).
 
     Args:
       x_q: ``[..., Lq, D_q]`` queries (self-attention: ``x_kv = x_q``).
-      x_kv: ``[..., Lk, D_kv]`` keys and values.
+      x_kv: ``[..., Lk, D_kv]`` keys and values (None when ``kv`` is given).
       key_mask: ``[..., Lk]`` bool, True = attend; None = attend everywhere.
       dropout_rate: dropout on the attention probabilities (BERT's attention_probs_dropout).
+      kv: ``(k, v)`` already projected (:func:`project_kv` of ``x_kv``), each
+        ``[..., Lk, nh, dh]``; the same result without projecting again.
     Returns:
       ``out [..., Lq, D_out]`` and, if ``return_attention``, the post-softmax (pre-dropout)
       weights ``[..., nh, Lq, Lk]``.
     """
     cdt = params["query"]["kernel"].dtype  # matmul dtype (float32, or bfloat16 when mixed)
     q = _project(params["query"], x_q)  # [..., Lq, nh, dh]
-    k = _project(params["key"], x_kv)  # [..., Lk, nh, dh]
-    v = _project(params["value"], x_kv)  # [..., Lk, nh, dh]
+    k, v = project_kv(params, x_kv) if kv is None else kv  # [..., Lk, nh, dh] each
     head_dim = q.shape[-1]
     scores = matmul_einsum("...qhd,...khd->...hqk", q, k, cdt) / math.sqrt(head_dim)  # [..., nh, Lq, Lk]
     if key_mask is not None:
