@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vln_jax.model import lxrt
 from vln_jax.model import navigator as nav
 from vln_jax.train import optim
 from vln_jax.train.config import OptimConfig
@@ -54,7 +55,7 @@ def test_scan_equals_manual_recurrence(model):
     out = apply(params, ids, mask, rgb, depth)
     lang = nav.encode_language(params, ids, mask, CFG)
     vis = nav.visual_tokens(params, rgb, depth, CFG)
-    lang_kv = nav.lxrt.language_kv(params["lxrt"], lang)  # apply projects the language K/V once
+    lang_kv = lxrt.language_kv(params["lxrt"], lang)  # apply projects the language K/V once
     state = lang[0]
     for t in range(T):
         with_kv = nav.step(params, state, vis[t], lang, mask, lang_kv)
