@@ -22,6 +22,7 @@ from vln_jax.locomotion.policy import load_policy
 from vln_jax.model import navigator
 from vln_jax.nav import env as nav
 from vln_jax.nav import metrics
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import geodesic, physics, render
 from vln_jax.world.scene import generate_house
 from vln_jax.world.scene_arrays import stack
@@ -83,8 +84,8 @@ def main(argv: list[str] | None = None) -> dict:
         ids=jnp.asarray(ids), lang_mask=jnp.asarray(ids > 0))
 
     # 4. one-by-one reset / step (pure functions, jit + vmap)
-    reset = jax.jit(jax.vmap(lambda sc, fi, n, st: nav.reset(env, sc, fi, n, st)))
-    step = jax.jit(jax.vmap(lambda s, a: nav.step(env, s, a)))
+    reset = sim_jit(jax.vmap(lambda sc, fi, n, st: nav.reset(env, sc, fi, n, st)))
+    step = sim_jit(jax.vmap(lambda s, a: nav.step(env, s, a)))
     state = reset(episodes.scene, episodes.fields, episodes.n_subtasks, episodes.start)
     state = step(state, jnp.full(args.houses, 1, jnp.int32))  # everyone: move forward
     print("after one forward action: trunk xy", np.asarray(state.data.qpos[:, :2]).round(2).tolist())

@@ -109,6 +109,7 @@ def physics_demo(house, cfg: WorldConfig, seconds: float, out: str) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from vln_jax.sim_jit import sim_jit
     from vln_jax.world import physics, robot
     from vln_jax.world.export import free_poses
 
@@ -120,7 +121,7 @@ def physics_demo(house, cfg: WorldConfig, seconds: float, out: str) -> dict:
     ctrl = jnp.asarray(robot.HOME_CTRL, jnp.float32)
     trunk = world.mj_model.body(robot.TRUNK_BODY).id
 
-    @jax.jit
+    @sim_jit
     def run(xy, yaw, push):
         d = physics.reset_data(world, xy, yaw)
         d = d.replace(xfrc_applied=d.xfrc_applied.at[trunk, :3].set(push))

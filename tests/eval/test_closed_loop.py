@@ -13,6 +13,7 @@ from vln_jax.eval import closed_loop as cl
 from vln_jax.model import navigator
 from vln_jax.nav import env as nav
 from vln_jax.nav import expert
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import camera, geodesic, physics, render
 
 CAM = CameraConfig(width=16, height=16)
@@ -90,7 +91,7 @@ def test_navigator_stepwise_equals_teacher_forced_apply(setup):
     pos = np.concatenate([np.asarray(s0.data.qpos[i, :3])[None], np.asarray(recs.pos[i, :-1])])
     quat = np.concatenate([np.asarray(s0.data.qpos[i, 3:7])[None], np.asarray(recs.quat[i, :-1])])
 
-    @jax.jit  # one compile for the T frames (eager op-by-op rendering took 3x longer on CPU)
+    @sim_jit  # one compile for the T frames (eager op-by-op rendering took 3x longer on CPU)
     def frame(p, q):
         cp, cq = camera.camera_pose(p, q, CAM.mount)
         return cl.navigator_frame_inputs(render.render(scene, cp, cq, CAM), ncfg)

@@ -12,6 +12,7 @@ import pytest
 from vln_jax.config import ConfigError
 from vln_jax.locomotion import env as E
 from vln_jax.locomotion.config import REWARD_TERMS, CommandConfig, LocomotionConfig, preset
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import physics
 
 N = 4
@@ -22,8 +23,8 @@ def setup():
     cfg = preset("smoke").env
     houses = E.make_houses(cfg)
     env = E.JoystickEnv(cfg, houses)
-    reset = jax.jit(jax.vmap(env.reset))
-    step = jax.jit(jax.vmap(env.step))
+    reset = sim_jit(jax.vmap(env.reset))
+    step = sim_jit(jax.vmap(env.step))
     # keys chosen so that the batch holds both flat-floor and in-house envs
     for seed in range(50):
         s0 = reset(jax.random.split(jax.random.PRNGKey(seed), N))
@@ -148,7 +149,7 @@ def test_house_contact_proxies(setup):
 
 def test_batched_step_equals_single_env_steps(setup):
     env, s0, s1, act = setup["env"], setup["s0"], setup["s1"], setup["act"]
-    one = jax.jit(env.step)
+    one = sim_jit(env.step)
     for i in (0, N - 1):
         si = jax.tree.map(lambda x, i=i: x[i], s0)
         out = one(si, act[i])

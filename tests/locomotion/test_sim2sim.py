@@ -26,6 +26,7 @@ from bench import locomotion as L
 from vln_jax.locomotion import env as E
 from vln_jax.locomotion import policy as P
 from vln_jax.locomotion.config import LocomotionConfig
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import robot
 
 # VLN_LOCOMOTION_POLICY points the tests at another policy file (a checkpoint before shipping)
@@ -102,7 +103,7 @@ def test_observation_mirror_equals_policy_observation(obs_fn, pol):
     m = env.world.mj_model
     assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, robot.TRUNK_BODY) == 1
     # the env's own training observation (noise level 0) is policy_observation
-    s = jax.jit(env.reset)(jax.random.PRNGKey(4))
+    s = sim_jit(env.reset)(jax.random.PRNGKey(4))
     np.testing.assert_array_equal(
         s.obs["state"],
         obs_fn(s.pipeline_state, s.info["last_act"], s.info["command"]),

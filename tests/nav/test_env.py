@@ -14,6 +14,7 @@ from tests.helpers import standing_policy
 from vln_jax.config import CameraConfig, PhysicsConfig
 from vln_jax.nav import env as nav
 from vln_jax.nav.expert import FORWARD, STOP
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import camera, physics, render
 
 CAM = CameraConfig(width=16, height=16)
@@ -30,8 +31,8 @@ def setup():
     world = physics.make_world(PhysicsConfig())
     envs = {lh: nav.NavEnv(world, standing_policy(), nav.NavConfig(long_horizon=lh, camera=CAM, max_control_steps=60))
             for lh in (False, True)}
-    fns = {lh: (_with_mount(jax.jit(lambda sc, fi, n, st, cam, e=e: nav.reset(e, sc, fi, n, st, cam))),
-                jax.jit(lambda s, a, e=e: nav.step(e, s, a))) for lh, e in envs.items()}
+    fns = {lh: (_with_mount(sim_jit(lambda sc, fi, n, st, cam, e=e: nav.reset(e, sc, fi, n, st, cam))),
+                sim_jit(lambda s, a, e=e: nav.step(e, s, a))) for lh, e in envs.items()}
     return scene, fields, near, far, fns
 
 
@@ -79,7 +80,7 @@ def test_camera_mount_is_a_run_time_input(setup):
     mast = reset(scene, fields, 1, start(far), camera.mount_offset("mast"))
     np.testing.assert_array_equal(np.asarray(mast.cam_offset), camera.MOUNTS["mast"])
     pos, quat = camera.camera_pose(mast.data.qpos[:3], mast.data.qpos[3:7], "mast")
-    want = jax.jit(render.render, static_argnums=3)(scene, pos, quat, CAM)
+    want = sim_jit(render.render, static_argnums=3)(scene, pos, quat, CAM)
     np.testing.assert_array_equal(np.asarray(mast.frame.depth), np.asarray(want.depth))
     np.testing.assert_array_equal(np.asarray(mast.frame.rgb), np.asarray(want.rgb))
     assert not np.array_equal(np.asarray(mast.frame.depth), np.asarray(head.frame.depth))

@@ -23,6 +23,7 @@ from vln_jax.model import navigator
 from vln_jax.model.config import replace as lang_replace
 from vln_jax.nav import env as nav
 from vln_jax.nav import expert
+from vln_jax.sim_jit import sim_jit
 from vln_jax.train import checkpoint, loop
 from vln_jax.train import dagger as D
 from vln_jax.train.config import OptimConfig
@@ -273,7 +274,7 @@ def test_buffer_holds_expert_labels_of_student_visited_states(run):
     i, t = 2, T - 1
     scene = jax.tree.map(lambda x: x[int(ep[i])], eps.scene)
 
-    @jax.jit  # one compile (eager op-by-op rendering is several times slower on CPU)
+    @sim_jit  # one compile (eager op-by-op rendering is several times slower on CPU)
     def frame(p, q):
         cp, cq = camera.camera_pose(p, q, CAM.mount)
         return cl.navigator_frame_inputs(render.render(scene, cp, cq, CAM), ncfg)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from vln_jax.config import PhysicsConfig
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import physics, robot
 from vln_jax.world.scene import generate_house
 from vln_jax.world.scene_arrays import from_primitives, stack
@@ -95,7 +96,7 @@ def rollout(world):
 
         return jax.lax.scan(body, data, None, length=n)
 
-    return jax.jit(run, static_argnums=3)
+    return sim_jit(run, static_argnums=3)
 
 
 _RESETS = {}  # one jitted reset per world (both batched tests reuse its compile)
@@ -103,7 +104,7 @@ _RESETS = {}  # one jitted reset per world (both batched tests reuse its compile
 
 def _reset(world, xy, yaw):
     if id(world) not in _RESETS:
-        _RESETS[id(world)] = (world, jax.jit(jax.vmap(lambda p, y: physics.reset_data(world, p, y))))
+        _RESETS[id(world)] = (world, sim_jit(jax.vmap(lambda p, y: physics.reset_data(world, p, y))))
     return _RESETS[id(world)][1](jnp.asarray(xy, jnp.float32), jnp.asarray(yaw, jnp.float32))
 
 
@@ -172,13 +173,13 @@ def test_without_house_contact_the_same_push_goes_through(rollout):
     bare = physics.make_world(PhysicsConfig(n_proxies=0))
     scenes = stack([_room(-1.5)])
     boxes = jax.vmap(physics.collision_boxes)(scenes)
-    data = jax.jit(jax.vmap(lambda p, y: physics.reset_data(bare, p, y)))(
+    data = sim_jit(jax.vmap(lambda p, y: physics.reset_data(bare, p, y)))(
         jnp.asarray([[WALL_FACE - 0.8, 0.0]], jnp.float32), jnp.zeros((1,), jnp.float32)
     )
     ctrl = jnp.asarray(robot.HOME_CTRL, jnp.float32)[None]
     trunk = bare.mj_model.body(robot.TRUNK_BODY).id
     data = data.replace(xfrc_applied=data.xfrc_applied.at[:, trunk, 0].set(120.0))
-    step = jax.jit(jax.vmap(lambda x, b, c: physics.control_step(bare, x, c, b)))
+    step = sim_jit(jax.vmap(lambda x, b, c: physics.control_step(bare, x, c, b)))
     for _ in range(100):
         data = step(data, boxes, ctrl)
     assert float(data.qpos[0, 0]) > WALL_FACE, "without contact the robot should pass the wall line"
@@ -196,13 +197,13 @@ def test_position_stage_reset_steps_like_a_full_forward():
     qpos = qpos.at[3:7].set(jnp.array([np.cos(0.35), 0.0, 0.0, np.sin(0.35)], jnp.float32))
     d0 = mjx.make_data(m).replace(qpos=qpos, qvel=jnp.full(m.nv, 0.05, jnp.float32),
                                   ctrl=jnp.asarray(robot.HOME_CTRL, jnp.float32))
-    full = jax.jit(lambda d: mjx.forward(m, d))(d0)
-    lite = jax.jit(lambda d: physics.position_stage(m, d))(d0)
+    full = sim_jit(lambda d: mjx.forward(m, d))(d0)
+    lite = sim_jit(lambda d: physics.position_stage(m, d))(d0)
     for name in ("xpos", "xquat", "xmat", "site_xpos", "geom_xpos", "cam_xpos"):
         np.testing.assert_array_equal(getattr(lite, name), getattr(full, name), err_msg=name)
     np.testing.assert_array_equal(lite._impl.contact.dist, full._impl.contact.dist)
     assert float(jnp.abs(full.qacc).max()) > 0 and float(jnp.abs(lite.qacc).max()) == 0  # lite skips dynamics
-    step = jax.jit(lambda d: mjx.step(m, d))
+    step = sim_jit(lambda d: mjx.step(m, d))
     a, b = step(full), step(lite)
     for name in ("qpos", "qvel", "qacc", "xpos", "sensordata"):
         np.testing.assert_array_equal(getattr(b, name), getattr(a, name), err_msg=name)

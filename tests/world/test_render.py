@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from vln_jax.config import CameraConfig
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import camera, mjcf, render
 from vln_jax.world import scene_arrays as sa
 from vln_jax.world.catalog import CAT_CEILING, CAT_FLOOR, CAT_WALL, CATEGORY_ID
@@ -379,11 +380,11 @@ def test_depth_clipped_float32(house):
     assert depth.dtype == np.float32 and depth.shape == (6, 8)
     assert depth.max() <= 2.0 and depth.min() >= 0.0
     assert np.any(depth == np.float32(2.0)), "far pixels must read max_depth"
-    ray = jax.jit(render.cast_ray)(
+    ray = sim_jit(render.cast_ray)(
         house, jnp.array([0.2, 2.0, 1.0]), jnp.array([1.0, 0.0, 0.0]), jnp.float32(2.0)
     )
     assert int(ray.kind) == render.KIND_NONE and int(ray.cat) == 0 and not np.isfinite(float(ray.t))
-    ray = jax.jit(render.cast_ray)(
+    ray = sim_jit(render.cast_ray)(
         house, jnp.array([0.2, 2.0, 1.0]), jnp.array([1.0, 0.0, 0.0]), jnp.float32(10.0)
     )
     assert int(ray.kind) == render.KIND_BOX and abs(float(ray.t) - (7.0 - T - 0.2)) < 1e-5
@@ -578,17 +579,17 @@ def test_vmap_of_render_uses_batch_rule(generated):
     sl = slice(0, 6)
     sc = jax.tree.map(lambda x: np.asarray(x)[sl], scenes)
     ref = render.render_bruteforce_batch_jit(sc, pos[sl], quat[sl], cfg=CFG_T)
-    f = jax.jit(jax.vmap(lambda s, p, q: render.render(s, p, q, CFG_T)))
+    f = sim_jit(jax.vmap(lambda s, p, q: render.render(s, p, q, CFG_T)))
     _assert_frames_equal(f(sc, pos[sl], quat[sl]), ref, "vmap(render)")
     # lax.map with batch_size (vmap inside a scan), and one house shared by the batch (in_axes None)
-    g = jax.jit(
+    g = sim_jit(
         lambda s, p, q: jax.lax.map(
             lambda a: render.render(a[0], a[1], a[2], CFG_T), (s, p, q), batch_size=3
         )
     )
     _assert_frames_equal(g(sc, pos[sl], quat[sl]), ref, "lax.map(render, batch_size=3)")
     one = jax.tree.map(lambda x: x[0], sc)
-    h = jax.jit(jax.vmap(lambda p, q: render.render(one, p, q, CFG_T)))
+    h = sim_jit(jax.vmap(lambda p, q: render.render(one, p, q, CFG_T)))
     ref1 = render.render_bruteforce_batch_jit(
         jax.tree.map(lambda x: np.broadcast_to(x, (2, *x.shape)), one), pos[:2], quat[:2], cfg=CFG_T
     )

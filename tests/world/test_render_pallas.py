@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from vln_jax.config import CameraConfig
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import camera, render
 from vln_jax.world import render_pallas as rp
 from vln_jax.world import scene_arrays as sa
@@ -183,7 +184,7 @@ def test_pallas_lowers_to_triton():
     quat = jnp.asarray(np.stack([_quat(30.0), _quat(-100.0, 20.0, 5.0)]))
     cfg = CameraConfig(width=32, height=32)
     for tiled in (True, False):
-        fn = jax.jit(lambda s, p, q, t=tiled: rp.render_pallas_batch(s, p, q, cfg, False, tiled=t))
+        fn = sim_jit(lambda s, p, q, t=tiled: rp.render_pallas_batch(s, p, q, cfg, False, tiled=t))
         text = fn.trace(scenes, pos, quat).lower(lowering_platforms=("cuda",)).as_text()
         assert text.count("xla.gpu.triton") == 1, "expected exactly one fused Triton kernel"
 

@@ -57,6 +57,7 @@ from vln_jax.nav.tasks import (
     sample_r2r,
     start_mask,
 )
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import camera, geodesic, physics, render
 from vln_jax.world.catalog import CATEGORY_NAMES
 from vln_jax.world.scene import House, generate_house
@@ -527,7 +528,7 @@ def make_rollout(world: physics.World, cfg: DatasetConfig, live_progress: bool =
 
     reset_env = nav.NavEnv(world, None, ncfg)  # reset does not use the policy
 
-    @jax.jit
+    @sim_jit
     def reset_slots_jit(tables: Tables, att: AttemptArrays, qis: jax.Array) -> nav.NavState:
         """Stripped NavStates [B] of attempts ``qis`` [B] (jitted: traced once, called twice)."""
 
@@ -663,7 +664,7 @@ def make_rollout(world: physics.World, cfg: DatasetConfig, live_progress: bool =
         c = jax.lax.while_loop(cond, body, carry)
         return RolloutOut(records=c.rec, outcome=c.out, iterations=c.it, busy=c.busy)
 
-    return jax.jit(rollout)
+    return sim_jit(rollout)
 
 
 # ---------------------------------------------------------------------------------------------

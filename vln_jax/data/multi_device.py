@@ -52,6 +52,7 @@ from vln_jax.data import generate as G
 from vln_jax.data import shards as S
 from vln_jax.locomotion import policy as loco_policy
 from vln_jax.nav import instructions as I
+from vln_jax.sim_jit import sim_jit
 
 AXIS = "gen"
 LAYOUT = "multi_device.json"
@@ -114,7 +115,7 @@ def sharded_rollout_fn(cfg: G.DatasetConfig, mesh: Mesh) -> Callable:
 
         f = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(), P(AXIS), P()), out_specs=P(AXIS),
                           check_vma=False)
-        _SHARDED[key] = jax.jit(f)
+        _SHARDED[key] = sim_jit(f)
     return _SHARDED[key]
 
 

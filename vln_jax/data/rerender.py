@@ -19,6 +19,7 @@ import numpy as np
 
 from vln_jax.config import CameraConfig, GeodesicConfig, SceneConfig
 from vln_jax.data.shards import Episode
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import render
 from vln_jax.world.scene import generate_house
 from vln_jax.world.scene_arrays import SceneArrays, stack
@@ -40,7 +41,7 @@ class HouseCache:
         return self.house(seed).to_arrays()
 
 
-@functools.partial(jax.jit, static_argnames=("cam",))
+@functools.partial(sim_jit, static_argnames=("cam",))
 def _render_rows(scenes: SceneArrays, idx: jax.Array, pos: jax.Array, quat: jax.Array, cam: CameraConfig):
     """Frames of cameras [N] (pos [N, 3], quat [N, 4]) in houses ``scenes[idx]``."""
     sc = jax.tree.map(lambda x: x[idx], scenes)

@@ -36,6 +36,7 @@ from vln_jax.model import depth_cnn, navigator, resnet
 from vln_jax.model.navigator import NavigatorConfig
 from vln_jax.nav import env as nav
 from vln_jax.nav import expert
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import geodesic
 from vln_jax.world.scene_arrays import SceneArrays
 
@@ -222,7 +223,7 @@ def make_rollout(env: nav.NavEnv, agent: Agent, record_attention: bool = False,
 
     batched = jax.vmap(one, in_axes=(None, 0, 0))
 
-    @jax.jit
+    @sim_jit
     def run(params, episodes: EpisodeInputs, key: jax.Array):  # noqa: ANN202
         b = episodes.start.shape[0]
         return batched(params, episodes, jax.random.split(key, b))

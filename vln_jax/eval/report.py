@@ -31,6 +31,7 @@ import jax
 import numpy as np
 
 from vln_jax.nav import metrics as M
+from vln_jax.sim_jit import sim_jit
 
 R2R_KEYS = ("success", "oracle_success", "ne", "spl", "progress", "path_length", "d0", "fell", "collisions",
             "decisions")
@@ -221,7 +222,7 @@ def render_poses(scene, pos: np.ndarray, quat: np.ndarray, cam) -> tuple[np.ndar
             fr = render.render(sc, cp, cq, cam)
             return fr.rgb, fr.depth
 
-        _RENDER[cam] = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+        _RENDER[cam] = sim_jit(jax.vmap(one, in_axes=(None, 0, 0)))
     rgb, depth = _RENDER[cam](scene, np.asarray(pos, np.float32), np.asarray(quat, np.float32))
     return np.asarray(rgb), np.asarray(depth)
 

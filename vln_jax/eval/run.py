@@ -44,6 +44,7 @@ from vln_jax.eval import episodes as E
 from vln_jax.eval import report as R
 from vln_jax.eval.episodes import EvalError
 from vln_jax.nav import env as nav
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import camera
 from vln_jax.world.scene_arrays import index as index_scene
 
@@ -242,7 +243,7 @@ class Slim(NamedTuple):
 def slim_rollout(rollout: Callable) -> Callable:
     """jit(tables, idx, key) -> Slim: gather the episodes, roll out, keep the host's part."""
 
-    @jax.jit
+    @sim_jit
     def run(params, tables: E.Tables, idx: jax.Array, key: jax.Array) -> Slim:  # noqa: ANN001
         s0, s_t, recs = rollout(params, E.gather(tables, idx), key)
         return Slim(s0.distance, s0.data.qpos[:, :7], s_t.fell, s_t.collisions, s_t.control_steps, s_t.n_subtasks,

@@ -86,6 +86,7 @@ import numpy as np
 from jax import lax
 
 from vln_jax.config import CameraConfig
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import scene_arrays as sa
 from vln_jax.world.camera import (
     check_pose,
@@ -857,10 +858,10 @@ def render_batch(
     return _many_fn(cfg, tiling)(scenes, jnp.asarray(cam_pos), jnp.asarray(cam_quat))
 
 
-render_jit = jax.jit(render, static_argnames=("cfg", "tiling"))
-render_batch_jit = jax.jit(render_batch, static_argnames=("cfg", "tiling"))
-render_bruteforce_jit = jax.jit(render_bruteforce, static_argnames=("cfg",))
-render_bruteforce_batch_jit = jax.jit(render_bruteforce_batch, static_argnames=("cfg",))
+render_jit = sim_jit(render, static_argnames=("cfg", "tiling"))
+render_batch_jit = sim_jit(render_batch, static_argnames=("cfg", "tiling"))
+render_bruteforce_jit = sim_jit(render_bruteforce, static_argnames=("cfg",))
+render_bruteforce_batch_jit = sim_jit(render_bruteforce_batch, static_argnames=("cfg",))
 
 
 class CullStats(NamedTuple):
@@ -890,7 +891,7 @@ def culling_stats(
     return jax.vmap(one)(scenes, cam_pos, cam_quat)
 
 
-culling_stats_jit = jax.jit(culling_stats, static_argnames=("cfg", "tiling"))
+culling_stats_jit = sim_jit(culling_stats, static_argnames=("cfg", "tiling"))
 
 
 def culling_summary(stats: CullStats) -> dict:

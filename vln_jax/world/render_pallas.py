@@ -80,6 +80,7 @@ from jax import lax
 from jax.experimental import pallas as pl
 
 from vln_jax.config import CameraConfig
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import render as R
 from vln_jax.world import scene_arrays as sa
 from vln_jax.world.camera import ray_directions
@@ -504,7 +505,7 @@ def render_pallas_batch(
     return R.Frame(rgb=rgb, depth=f[..., 0], semantic=image(outi), valid=cam.valid)
 
 
-render_pallas_batch_jit = jax.jit(
+render_pallas_batch_jit = sim_jit(
     render_pallas_batch,
     static_argnames=("cfg", "interpret", "tiled", "tiling", "num_warps", "num_stages"),
 )

@@ -1,0 +1,52 @@
+"""``sim_jit``: jax.jit with the legacy-emitter compile option on CPU, decided at first call."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vln_jax import sim_jit as S
+
+
+def _double(x):  # [N] -> [N]
+    return 2.0 * jnp.sin(x)
+
+
+def test_options_on_cpu_and_switch(monkeypatch):
+    assert jax.default_backend() == "cpu"
+    assert S.compiler_options() == {"xla_cpu_use_fusion_emitters": False}
+    monkeypatch.setenv("VLN_SIM_JIT_LEGACY_EMITTERS", "0")
+    assert S.compiler_options() is None
+
+
+def test_jit_gets_options_at_first_call_not_at_creation(monkeypatch):
+    seen = []
+    real = jax.jit
+
+    def spy(fun, **kw):  # noqa: ANN001, ANN003, ANN202
+        seen.append(kw)
+        return real(fun, **kw)
+
+    monkeypatch.setattr(S.jax, "jit", spy)
+    f = S.sim_jit(_double, static_argnames=())
+    assert seen == [] and f.__name__ == "_double"
+    x = jnp.linspace(0.0, 1.0, 7)
+    np.testing.assert_array_equal(f(x), real(_double)(x))
+    f(x)
+    assert seen == [{"compiler_options": {"xla_cpu_use_fusion_emitters": False}, "static_argnames": ()}]
+
+
+def test_decorator_forms_and_lower():
+    @S.sim_jit
+    def a(x):  # noqa: ANN001, ANN202
+        return x + 1
+
+    import functools
+
+    @functools.partial(S.sim_jit, static_argnames="k")
+    def b(x, k):  # noqa: ANN001, ANN202
+        return x * k
+
+    x = jnp.arange(3.0)
+    np.testing.assert_array_equal(a(x), x + 1)
+    np.testing.assert_array_equal(b(x, k=3), 3 * x)
+    np.testing.assert_array_equal(a.lower(x).compile()(x), x + 1)

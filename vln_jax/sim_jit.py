@@ -1,0 +1,58 @@
+"""``sim_jit``: ``jax.jit`` for simulation programs (MJX physics, the ray-cast renderer).
+
+On the CPU backend XLA's fusion emitters (its default) compile these programs 5-30% slower than
+its legacy loop emitters, with bit-identical results (measured on nav steps, the renderer and the
+generator rollout; NOTES.md, sessions 11-12), while the navigator's dense programs compile
+slower with the legacy ones. So the simulation programs ask for the legacy emitters through
+per-program compile options, on CPU only; on GPU ``sim_jit`` is plain ``jax.jit``.
+
+The backend is looked up at the first call, not at import (importing vln_jax must not start
+JAX's backends). ``VLN_SIM_JIT_LEGACY_EMITTERS=0`` turns the option off (for A/B timing).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Callable
+from typing import Any
+
+import jax
+
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def compiler_options() -> dict[str, Any] | None:
+    """The compile options of a simulation program on the current default backend."""
+    if os.environ.get("VLN_SIM_JIT_LEGACY_EMITTERS", "1") == "0" or jax.default_backend() != "cpu":
+        return None
+    return dict(CPU_COMPILER_OPTIONS)
+
+
+class _SimJit:
+    """A ``jax.jit`` made at the first use, with ``compiler_options()`` of that moment."""
+
+    def __init__(self, fun: Callable, jit_kwargs: dict[str, Any]) -> None:
+        self._fun, self._jit_kwargs, self._jitted = fun, jit_kwargs, None
+        functools.update_wrapper(self, fun)
+
+    def _get(self) -> Callable:
+        if self._jitted is None:
+            self._jitted = jax.jit(self._fun, compiler_options=compiler_options(), **self._jit_kwargs)
+        return self._jitted
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        return self._get()(*args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:  # .lower, .trace, .eval_shape, ...
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self._get(), name)
+
+
+def sim_jit(fun: Callable | None = None, **jit_kwargs: Any) -> Any:
+    """``jax.jit(fun, **jit_kwargs)`` with the simulation compile options; also a decorator factory
+    (``@sim_jit`` or ``@functools.partial(sim_jit, static_argnames=...)``)."""
+    if fun is None:
+        return functools.partial(sim_jit, **jit_kwargs)
+    return _SimJit(fun, jit_kwargs)
