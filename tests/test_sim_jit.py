@@ -50,3 +50,12 @@ def test_decorator_forms_and_lower():
     np.testing.assert_array_equal(a(x), x + 1)
     np.testing.assert_array_equal(b(x, k=3), 3 * x)
     np.testing.assert_array_equal(a.lower(x).compile()(x), x + 1)
+
+
+def test_nested_in_another_trace_is_a_plain_jit():
+    inner = S.sim_jit(_double)
+    outer = S.sim_jit(lambda x: inner(x) + 1.0)  # JAX refuses compile options on a nested jit
+    x = jnp.linspace(0.0, 1.0, 5)
+    np.testing.assert_array_equal(outer(x), _double(x) + 1.0)
+    np.testing.assert_array_equal(jax.vmap(inner)(x), inner(x))
+    np.testing.assert_array_equal(jax.jit(inner)(x), inner(x))

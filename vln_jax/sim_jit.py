@@ -18,6 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+from jax._src import core as _core  # trace_state_clean: no public equivalent
 
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
@@ -29,11 +30,17 @@ def compiler_options() -> dict[str, Any] | None:
     return dict(CPU_COMPILER_OPTIONS)
 
 
+def _under_trace() -> bool:
+    """True inside a jit / vmap / grad trace (where JAX refuses compile options on a nested jit)."""
+    return not _core.trace_state_clean()
+
+
 class _SimJit:
-    """A ``jax.jit`` made at the first use, with ``compiler_options()`` of that moment."""
+    """A ``jax.jit`` made at the first use, with ``compiler_options()`` of that moment; called
+    inside another trace it is a plain nested ``jax.jit`` (the outer program's options rule)."""
 
     def __init__(self, fun: Callable, jit_kwargs: dict[str, Any]) -> None:
-        self._fun, self._jit_kwargs, self._jitted = fun, jit_kwargs, None
+        self._fun, self._jit_kwargs, self._jitted, self._nested = fun, jit_kwargs, None, None
         functools.update_wrapper(self, fun)
 
     def _get(self) -> Callable:
@@ -42,6 +49,10 @@ class _SimJit:
         return self._jitted
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        if _under_trace():
+            if self._nested is None:
+                self._nested = jax.jit(self._fun, **self._jit_kwargs)
+            return self._nested(*args, **kwargs)
         return self._get()(*args, **kwargs)
 
     def __getattr__(self, name: str) -> Any:  # .lower, .trace, .eval_shape, ...
