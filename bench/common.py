@@ -36,6 +36,10 @@ def peak_fp32(info: dict[str, Any]) -> float | None:
 
 
 def git_commit() -> str:
+    # VLN_COMMIT wins: the GPU machine's copy of the tree can hold a stale .git (session 12's
+    # JSONs said 0d76669+dirty for a run of 5f9cfc9); tools/gpu_env.sh sets it there
+    if os.environ.get("VLN_COMMIT", "unknown") != "unknown":
+        return os.environ["VLN_COMMIT"]
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True
@@ -45,8 +49,7 @@ def git_commit() -> str:
         ).stdout.strip()
         return out.stdout.strip() + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
-        # the GPU machine gets a copy of the tree without .git: pass VLN_COMMIT=<hash> there
-        return os.environ.get("VLN_COMMIT", "unknown")
+        return "unknown"
 
 
 def time_fn(fn: Callable[[], Any], reps: int = 5, warmup: int = 1, label: str | None = None) -> dict[str, float]:
