@@ -13,12 +13,14 @@ def _double(x):  # [N] -> [N]
 
 def test_options_on_cpu_and_switch(monkeypatch):
     assert jax.default_backend() == "cpu"
+    monkeypatch.delenv("VLN_SIM_JIT_LEGACY_EMITTERS", raising=False)  # the default is on
     assert S.compiler_options() == {"xla_cpu_use_fusion_emitters": False}
     monkeypatch.setenv("VLN_SIM_JIT_LEGACY_EMITTERS", "0")
     assert S.compiler_options() is None
 
 
 def test_jit_gets_options_at_first_call_not_at_creation(monkeypatch):
+    monkeypatch.delenv("VLN_SIM_JIT_LEGACY_EMITTERS", raising=False)
     seen = []
     real = jax.jit
 
