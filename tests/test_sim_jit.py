@@ -34,7 +34,9 @@ def test_jit_gets_options_at_first_call_not_at_creation(monkeypatch):
     x = jnp.linspace(0.0, 1.0, 7)
     np.testing.assert_array_equal(f(x), real(_double)(x))
     f(x)
-    assert seen == [{"compiler_options": {"xla_cpu_use_fusion_emitters": False}, "static_argnames": ()}]
+    # the top-level jit with the options, and the plain one for calls inside another trace
+    assert seen == [{"compiler_options": {"xla_cpu_use_fusion_emitters": False}, "static_argnames": ()},
+                    {"static_argnames": ()}]
 
 
 def test_decorator_forms_and_lower():
@@ -61,3 +63,11 @@ def test_nested_in_another_trace_is_a_plain_jit():
     np.testing.assert_array_equal(outer(x), _double(x) + 1.0)
     np.testing.assert_array_equal(jax.vmap(inner)(x), inner(x))
     np.testing.assert_array_equal(jax.jit(inner)(x), inner(x))
+
+
+def test_without_options_one_jit_serves_top_level_and_nested(monkeypatch):
+    monkeypatch.setenv("VLN_SIM_JIT_LEGACY_EMITTERS", "0")
+    f = S.sim_jit(_double)
+    x = jnp.arange(4.0)
+    np.testing.assert_array_equal(jax.jit(lambda y: f(y))(x), f(x))
+    assert f._nested is f._jitted

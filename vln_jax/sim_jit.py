@@ -18,7 +18,7 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
-from jax._src import core as _core  # trace_state_clean: no public equivalent
+from jax._src import core as _core  # trace_state_clean has no public equivalent
 
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
@@ -30,9 +30,12 @@ def compiler_options() -> dict[str, Any] | None:
     return dict(CPU_COMPILER_OPTIONS)
 
 
-def _under_trace() -> bool:
+def _under_trace(args: tuple, kwargs: dict) -> bool:
     """True inside a jit / vmap / grad trace (where JAX refuses compile options on a nested jit)."""
-    return not _core.trace_state_clean()
+    clean = getattr(_core, "trace_state_clean", None)  # private: fall back to the arguments
+    if clean is not None:
+        return not clean()
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs)))
 
 
 class _SimJit:
@@ -45,15 +48,15 @@ class _SimJit:
 
     def _get(self) -> Callable:
         if self._jitted is None:
-            self._jitted = jax.jit(self._fun, compiler_options=compiler_options(), **self._jit_kwargs)
+            options = compiler_options()
+            self._jitted = jax.jit(self._fun, compiler_options=options, **self._jit_kwargs)
+            # without options (GPU) one jit serves both, so a nested call shares its trace cache
+            self._nested = self._jitted if options is None else jax.jit(self._fun, **self._jit_kwargs)
         return self._jitted
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
-        if _under_trace():
-            if self._nested is None:
-                self._nested = jax.jit(self._fun, **self._jit_kwargs)
-            return self._nested(*args, **kwargs)
-        return self._get()(*args, **kwargs)
+        top = self._get()
+        return self._nested(*args, **kwargs) if _under_trace(args, kwargs) else top(*args, **kwargs)
 
     def __getattr__(self, name: str) -> Any:  # .lower, .trace, .eval_shape, ...
         if name.startswith("__"):
