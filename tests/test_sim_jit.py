@@ -1,5 +1,7 @@
 """``sim_jit``: jax.jit with the legacy-emitter compile option on CPU, decided at first call."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,8 +45,6 @@ def test_decorator_forms_and_lower():
     @S.sim_jit
     def a(x):  # noqa: ANN001, ANN202
         return x + 1
-
-    import functools
 
     @functools.partial(S.sim_jit, static_argnames="k")
     def b(x, k):  # noqa: ANN001, ANN202
