@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# Issue 6, "reproduce the source work's experiment at scale": one training-set size per call.
+# Generates N expert episodes (training houses, --seed 0) and E evaluation episodes in unseen
+# houses (--seed 1: house seeds never overlap), trains the navigator by teacher forcing, then
+# evaluates it and the oracle / forward / random baselines closed loop on the same unseen
+# episodes. Usage on the device machine (see NOTES.md, "GPU runs"):
+#   source tools/gpu_env.sh <commit> && bash tools/gpu_reproduce.sh "$OUT" [N] [ITERATIONS]
+# Environment (defaults in brackets): E [1000] evaluation episodes, BS [16] training batch,
+# NAV [paper] navigator preset, WORLD [paper] world preset (houses, 224x224 camera), GEN_B
+# [1024] generation batch, EVAL_B [256] evaluation batch, TRAIN_HOUSES [64], EVAL_HOUSES [16],
+# AGENTS [oracle forward random], GEN_ARGS [] config overrides for both datasets (e.g.
+# task.max_distance=2.5 for a quick CPU check), WORK [/tmp/repro] where the shards go (not sent back: frames
+# are re-rendered from them). Logs, stats, the training run's plots / config and every
+# evaluation report go under OUT; a summary of the headline numbers is printed at the end.
+out=${1:?usage: gpu_reproduce.sh OUT [N] [ITERATIONS]}
+n=${2:-869}
+iters=${3:-300}
+E=${E:-1000} BS=${BS:-16} NAV=${NAV:-paper} WORLD=${WORLD:-paper} GEN_B=${GEN_B:-1024}
+EVAL_B=${EVAL_B:-256} TRAIN_HOUSES=${TRAIN_HOUSES:-64} EVAL_HOUSES=${EVAL_HOUSES:-16}
+AGENTS=${AGENTS:-oracle forward random} WORK=${WORK:-/tmp/repro}
+mkdir -p "$out" "$WORK"
+train=$WORK/train_$n unseen=$WORK/unseen_$E run=$WORK/nav_${NAV}_$n
+
+step() {  # step NAME CMD...: run CMD with its log in OUT/NAME.log; print rc, seconds, log tail
+  local name=$1 t0
+  shift
+  t0=$(date +%s)
+  "$@" > "$out/$name.log" 2>&1
+  local rc=$?
+  echo "$name rc=$rc $(( $(date +%s) - t0 )) s"
+  tail -3 "$out/$name.log"
+  return $rc
+}
+
+gen() {  # gen NAME EPISODES DIR SEED HOUSES
+  step "$1" python -m experiments.generate_dataset --episodes "$2" --out "$3" --seed "$4" \
+    --houses "$5" --batch "$GEN_B" --preset "$WORLD" --no-progress $GEN_ARGS || return 1
+  mkdir -p "$out/$1"
+  cp "$3"/stats.json "$3"/config.json "$3"/manifest.json "$out/$1/" 2>/dev/null
+  return 0
+}
+
+gen gen_train "$n" "$train" 0 "$TRAIN_HOUSES" || exit 1
+gen gen_unseen "$E" "$unseen" 1 "$EVAL_HOUSES" || exit 1
+step train python -m experiments.train_navigator --data "$train" --out "$run" --preset "$NAV" \
+  --iterations "$iters" --batch-size "$BS" --no-progress
+mkdir -p "$out/train"
+for f in log.jsonl loss.png actions.png confusion.json config.json; do
+  cp "$run/$f" "$out/train/" 2>/dev/null
+done
+if [ -d "$run/checkpoints" ]; then
+  step eval_navigator python -m experiments.evaluate --checkpoint "$run" --data "$unseen" --split unseen \
+    --episodes "$E" --batch "$EVAL_B" --out "$out/eval_navigator" --videos 1 --maps 2 --no-progress
+fi
+for a in $AGENTS; do
+  step "eval_$a" python -m experiments.evaluate --agent "$a" --data "$unseen" --split unseen \
+    --episodes "$E" --batch "$EVAL_B" --out "$out/eval_$a" --videos 0 --maps 1 --no-progress
+done
+python - "$out" <<'EOF'
+import json, os, sys
+out = sys.argv[1]
+for name in sorted(os.listdir(out)):
+    p = os.path.join(out, name, "results.json")
+    if name.startswith("eval_") and os.path.exists(p):
+        s = json.load(open(p)).get("summary", {}).get("overall", {})
+        print(name, {k: s.get(k) for k in ("episodes", "success", "oracle_success", "spl", "progress", "ne")})
+log = os.path.join(out, "train", "log.jsonl")
+if os.path.exists(log):
+    vals = [json.loads(x) for x in open(log) if '"val' in x]
+    print("last validation:", vals[-1] if vals else None)
+EOF
