@@ -26,7 +26,8 @@ evaluation is ``B / (s_per_decision * T + language)`` (``episodes_per_s``), and
 ``s_for_1000_episodes`` is 1000 divided by it (the issue's target: <= 600 s on one H100).
 ``split`` gives model / physics / render as fractions of their sum, and ``overhead_frac`` the
 part of the whole decision not in the three (scan, gathers, fusion differences; negative when
-fusion makes the whole cheaper than its parts). A row that fails (e.g. out of memory) records
+fusion makes the whole cheaper than its parts). ``--skip-whole`` times only the parts (a short
+GPU call); ``s_per_decision`` is then their sum. A row that fails (e.g. out of memory) records
 its error and the other rows go on; JSON ``bench/results/eval_<device>.json`` after every row.
 """
 
@@ -92,14 +93,15 @@ def run_batch(args, cfg, pool, policy, ncfg, params, batch: int, partial=None) -
     budget = cl.num_decisions(cfg.nav)
     row: dict = {"batch": batch, "res": args.res, "decisions": args.decisions, "budget_decisions": budget}
 
-    whole = slim_rollout(cl.make_rollout(env, agent, decisions=args.decisions))
-    t = time_fn(lambda: whole(params, tb, idx, key), reps=args.reps, label=f"B={batch} whole rollout")
-    row["whole_s"] = t["min_s"]
-    row["whole_compile_s"] = t["first_call_s"] - t["min_s"]
-    row["s_per_decision"] = t["min_s"] / args.decisions
-    if partial is not None:
-        partial({**row, "status": "partial (whole rollout only)",
-                 "episodes_per_s_without_language": batch / (row["s_per_decision"] * budget)})
+    if not args.skip_whole:
+        whole = slim_rollout(cl.make_rollout(env, agent, decisions=args.decisions))
+        t = time_fn(lambda: whole(params, tb, idx, key), reps=args.reps, label=f"B={batch} whole rollout")
+        row["whole_s"] = t["min_s"]
+        row["whole_compile_s"] = t["first_call_s"] - t["min_s"]
+        row["s_per_decision"] = t["min_s"] / args.decisions
+        if partial is not None:
+            partial({**row, "status": "partial (whole rollout only)",
+                     "episodes_per_s_without_language": batch / (row["s_per_decision"] * budget)})
 
     ep = E.gather(tb, idx)
     states = jax.jit(jax.vmap(lambda e: nav.reset(env, e.scene, e.fields, e.n_subtasks, e.start)))(ep)
@@ -118,7 +120,11 @@ def run_batch(args, cfg, pool, policy, ncfg, params, batch: int, partial=None) -
     row["split"] = {k: row[f"{k}_s"] / parts for k in ("model", "physics", "render")}
     row["model_frac"], row["physics_frac"], row["render_frac"] = (row["split"][k] for k in ("model", "physics",
                                                                                            "render"))
-    row["overhead_frac"] = (row["s_per_decision"] - parts) / row["s_per_decision"]
+    if args.skip_whole:  # no whole rollout timed: the parts' sum stands in for a decision (said in the row)
+        row["s_per_decision"] = parts
+        row["s_per_decision_from"] = "sum of the parts (--skip-whole; no whole rollout timed)"
+    else:
+        row["overhead_frac"] = (row["s_per_decision"] - parts) / row["s_per_decision"]
     ep_s = batch / (row["s_per_decision"] * budget + row["language_s"])
     row["episodes_per_s"] = ep_s
     row["s_for_1000_episodes"] = 1000.0 / ep_s
@@ -141,6 +147,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--houses", type=int, default=8)
     ap.add_argument("--decisions", type=int, default=8, help="decisions of the timed whole rollout")
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--skip-whole", action="store_true",
+                    help="time only the parts (model / physics / render / language), not the whole rollout; "
+                         "s_per_decision is then their sum")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policy", default="data/policies/go2_joystick/policy.npz")
     ap.add_argument("--out", default="bench/results")

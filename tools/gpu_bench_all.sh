@@ -6,7 +6,8 @@
 # its JSON under $OUT as it goes and its log to $OUT/<suite>.log. The limits add up to more than
 # one 600 s call: pass two or three suites per call (measured compiles: dataset B=1024 71 s,
 # eval whole rollout B=256 96 s, both on an H200). A suite's limit and batches can be overridden
-# from the environment: T_<suite>=SECONDS, B_<suite>=LIST (e.g. T_dataset=400 B_eval=256).
+# from the environment: T_<suite>=SECONDS, B_<suite>=LIST (e.g. T_dataset=400 B_eval=256);
+# EVAL_ARGS adds flags to the eval suite (EVAL_ARGS=--skip-whole: the model / physics / render split only).
 out=${1:?usage: gpu_bench_all.sh OUT [suite ...]}; shift
 suites=${*:-locomotion throughput dataset navigator eval render}
 for s in $suites; do
@@ -21,7 +22,7 @@ for s in $suites; do
     navigator)  timeout ${T_navigator:-140} python -m experiments.benchmark navigator --preset paper --batches ${B_navigator:-2,16} --steps 64 \
                   --precision tf32 --impls ${NAV_IMPLS:-jax,torch_eager,torch_compile} --reps 5 --warmup 2 --budget-s ${NAV_BUDGET:-90} --grace-s ${NAV_GRACE:-40} --out "$out" ;;
     eval)       timeout ${T_eval:-240} python -m experiments.benchmark eval --batches ${B_eval:-256,1024} --decisions 4 --reps 1 \
-                  --out "$out" ;;
+                  --out "$out" ${EVAL_ARGS} ;;
     render)     timeout ${T_render:-120} python -m experiments.benchmark world --part render --pallas --out "$out" ;;
     *) echo "unknown suite $s"; continue ;;
   esac > "$out/$s.log" 2>&1

@@ -1,6 +1,7 @@
 """The evaluation benchmark's code path (``python -m experiments.benchmark eval``) on CPU at tiny
 sizes: small navigator, 16x16 camera, batch 2, 2 decisions, standing policy; the JSON row has
-the whole-rollout time, the model / physics / render split and the episodes/s it implies."""
+the whole-rollout time, the model / physics / render split and the episodes/s it implies;
+with --skip-whole only the parts."""
 
 import json
 import os
@@ -10,10 +11,13 @@ import numpy as np
 from experiments import benchmark
 
 
+ARGS = ["eval", "--preset", "small", "--navigator", "small", "--res", "16", "--batches", "2", "--decisions", "2",
+        "--houses", "2", "--reps", "1", "--policy", "standing", "--scene.max_rooms", "4",
+        "--nav.geodesic.grid_size", "128"]
+
+
 def test_eval_benchmark_smoke_cpu(tmp_path):
-    benchmark.main(["eval", "--preset", "small", "--navigator", "small", "--res", "16", "--batches", "2",
-                    "--decisions", "2", "--houses", "2", "--reps", "1", "--policy", "standing",
-                    "--out", str(tmp_path), "--scene.max_rooms", "4", "--nav.geodesic.grid_size", "128"])
+    benchmark.main([*ARGS, "--out", str(tmp_path)])
     files = os.listdir(tmp_path)
     assert files == ["eval_cpu.json"], files
     doc = json.load(open(tmp_path / files[0]))
@@ -29,3 +33,12 @@ def test_eval_benchmark_smoke_cpu(tmp_path):
     want = 2 / (row["s_per_decision"] * row["budget_decisions"] + row["language_s"])
     np.testing.assert_allclose(row["episodes_per_s"], want, rtol=1e-9)
     assert doc["navigator"]["lxrt_layers"] == 2
+
+    # --skip-whole (a short GPU call): the same parts (compiled programs from the cache), no whole
+    # rollout, and s_per_decision is their sum
+    parts_dir = tmp_path / "parts"
+    benchmark.main([*ARGS, "--out", str(parts_dir), "--skip-whole"])
+    (p,) = json.load(open(parts_dir / "eval_cpu.json"))["rows"]
+    assert p["status"] == "ok" and "whole_s" not in p and "overhead_frac" not in p, p
+    np.testing.assert_allclose(p["s_per_decision"], p["model_s"] + p["physics_s"] + p["render_s"], rtol=1e-12)
+    assert "sum of the parts" in p["s_per_decision_from"]
