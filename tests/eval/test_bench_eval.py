@@ -10,7 +10,6 @@ import numpy as np
 
 from experiments import benchmark
 
-
 ARGS = ["eval", "--preset", "small", "--navigator", "small", "--res", "16", "--batches", "2", "--decisions", "2",
         "--houses", "2", "--reps", "1", "--policy", "standing", "--scene.max_rooms", "4",
         "--nav.geodesic.grid_size", "128"]
