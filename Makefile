@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml
 
 # pytest exit code 5 ("no tests collected") is a failure here, never a silent pass.
 test: setup
-	$(VPY) -m pytest -n 2 --dist loadfile tests; rc=$$?; \
+	$(VPY) -m pytest -n 2 --dist loadfile --no-loadscope-reorder tests; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
 
 demo: setup

@@ -18,6 +18,23 @@ jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+def pytest_collection_modifyitems(config, items):  # noqa: ANN001, ANN201
+    """Longest test files first (seconds from tests/file_durations.json, written by
+    ``tools/suite_profile.py --write-durations``; files not listed go last), tests within a file
+    in their own order. With ``make test``'s ``-n 2 --dist loadfile --no-loadscope-reorder`` the
+    two workers take files in this order, so the suite does not end on one long file running
+    alone (longest-first scheduling)."""
+    import json
+
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "file_durations.json")
+    try:
+        with open(path) as f:
+            seconds = json.load(f)
+    except (OSError, ValueError):
+        return
+    items.sort(key=lambda item: -float(seconds.get(item.nodeid.split("::")[0], 0.0)))  # stable
+
+
 # VLN_TEST_PROFILE=<file.jsonl>: one line per test phase with its wall time and the seconds JAX
 # spent tracing and compiling in it (to find what makes the suite slow; tools/suite_profile.py
 # sums them per file).

@@ -1,15 +1,18 @@
 """Sums a ``VLN_TEST_PROFILE`` log (tests/conftest.py) per test file: wall seconds and the part
 JAX spent tracing / lowering / compiling, slowest first; with ``--functions``, also the jitted
 functions that were compiled (persistent-cache misses of 1 s or more) per file, and the names
-compiled in more than one file (candidates for sharing one configuration). Usage:
-    VLN_TEST_PROFILE=/tmp/prof.jsonl make test; python tools/suite_profile.py /tmp/prof.jsonl [--functions]"""
+compiled in more than one file (candidates for sharing one configuration); with
+``--write-durations FILE``, writes each file's wall seconds as JSON (tests/file_durations.json:
+tests/conftest.py runs the longest files first, so the two xdist workers finish together). Usage:
+    VLN_TEST_PROFILE=/tmp/prof.jsonl make test
+    python tools/suite_profile.py /tmp/prof.jsonl [--functions] [--write-durations tests/file_durations.json]"""
 
 import collections
 import json
 import sys
 
 
-def main(path: str, functions: bool = False, top: int = 40) -> None:
+def main(path: str, functions: bool = False, top: int = 40, durations: str | None = None) -> None:
     tot: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     comp: dict[str, list] = collections.defaultdict(list)
     for line in open(path):
@@ -20,6 +23,10 @@ def main(path: str, functions: bool = False, top: int = 40) -> None:
             f[k] += r.get(k, 0)
         comp[name] += r.get("compiles", [])
     rows = sorted(tot.items(), key=lambda kv: -kv[1]["wall_s"])
+    if durations:
+        with open(durations, "w") as f:
+            json.dump({name: round(c["wall_s"], 1) for name, c in rows}, f, indent=1)
+            f.write("\n")
     print(f"{'file':56s} {'wall_s':>8s} {'compile':>8s} {'trace':>8s} {'lower':>8s} {'hits':>5s}")
     for name, c in rows[:top]:
         print(f"{name:56s} {c['wall_s']:8.1f} {c['compile_s']:8.1f} {c['trace_s']:8.1f} {c['lower_s']:8.1f} "
@@ -44,4 +51,6 @@ def main(path: str, functions: bool = False, top: int = 40) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], functions="--functions" in sys.argv[2:])
+    argv = sys.argv[2:]
+    out = argv[argv.index("--write-durations") + 1] if "--write-durations" in argv else None
+    main(sys.argv[1], functions="--functions" in argv, durations=out)
