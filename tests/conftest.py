@@ -13,6 +13,7 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 # renderer no longer equalled brute force bit for bit (4 tests failed). See NOTES.md.
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
@@ -27,12 +28,15 @@ def pytest_collection_modifyitems(config, items):  # noqa: ANN001, ANN201
     import json
 
     path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "file_durations.json")
+    if not os.path.exists(path):
+        return
     try:
         with open(path) as f:
-            seconds = json.load(f)
-    except (OSError, ValueError):
-        return
-    items.sort(key=lambda item: -float(seconds.get(item.nodeid.split("::")[0], 0.0)))  # stable
+            seconds = {str(k): float(v) for k, v in json.load(f).items()}
+    except (ValueError, TypeError, AttributeError) as e:
+        raise pytest.UsageError(f"{path}: not a JSON object of file -> seconds ({e}); rewrite it with "
+                                "tools/suite_profile.py --write-durations") from e
+    items.sort(key=lambda item: -seconds.get(item.nodeid.split("::")[0], 0.0))  # stable
 
 
 # VLN_TEST_PROFILE=<file.jsonl>: one line per test phase with its wall time and the seconds JAX
