@@ -8,6 +8,11 @@ commands every 0.4 s, the navigator's action length) -- over ``--envs`` envs x `
 under three conditions: ``flat`` (empty floor, nominal model), ``furnished`` (the env's houses,
 envs at the pre-sampled free-floor starts, nominal model) and ``randomized`` (flat floor, the
 env's domain randomisation: friction, link / trunk masses, motor strength, initial joint noise).
+``forward_steered`` is forward with a wall reflex: while a house box is within ``STEER_REACH``
+m ahead of the trunk (``STEER_REACH + STEER_HYSTERESIS`` once turning) the robot is commanded to
+turn left in place, then forward again -- how the navigator uses the gait (forward through free
+space, turns at walls); in ``furnished`` it measures forward tracking and falls in free
+corridors rather than pressed into a wall, and equals ``forward`` on the flat floor.
 Observation noise and pushes are off. Reported per row (after a ``--warmup`` s start-up that
 only counts towards falls; envs that fell are dropped from the velocity statistics, and so are
 the steps on which a robot touches house geometry: a robot walking into a wall cannot track
@@ -57,9 +62,21 @@ from vln_jax.locomotion.config import LocomotionConfig, LocomotionTrainConfig, P
 from vln_jax.world import physics, robot
 
 DEFAULT_POLICY = "data/policies/go2_joystick/policy.npz"
-MODES: tuple[str, ...] = ("forward", "turn_left", "turn_right", "stand", "switching")
+MODES: tuple[str, ...] = (
+    "forward",
+    "turn_left",
+    "turn_right",
+    "stand",
+    "switching",
+    "forward_steered",
+)
 N_CMD = 4  # fixed commands: forward, turn left, turn right, stand (rows of command_table)
 SWITCHING = 4  # mode index of "switching"
+STEERED = 5  # mode index of "forward_steered"
+STEER_REACH = 0.5  # m ahead of the trunk centre a house box makes a steered robot turn
+STEER_HYSTERESIS = 0.25  # m added to the reach while turning (turns past the corner)
+STEER_HALF_WIDTH = 0.15  # m: the probe's lateral offsets (the Go2 body is ~0.3 m wide)
+STEER_PROBE_Z = 0.2  # m above the floor: the probe's height (legs and trunk)
 CONDITIONS: tuple[str, ...] = ("flat", "furnished", "randomized")
 TARGETS: dict[str, float] = {
     "tracking_err": 0.10,  # fraction of the command
@@ -160,6 +177,28 @@ def xla_policy_flops(params: P.PolicyParams, batch: int = 1) -> float | None:
 
 
 # ----------------------------------------------------------------------------- rollout
+def obstacle_ahead(
+    xy: jax.Array, yaw: jax.Array, boxes: physics.CollisionBoxes, reach: jax.Array
+) -> jax.Array:
+    """[] bool: a masked-in house box holds a probe point ``reach`` m ahead of ``xy`` [2] along
+    ``yaw`` [] (or half-way there), at lateral offsets 0 and +-``STEER_HALF_WIDTH`` m and
+    height ``STEER_PROBE_Z`` (boxes are axis aligned: center / half [NP, 3], mask [NP])."""
+    fwd = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])  # [2]
+    left = jnp.stack([-fwd[1], fwd[0]])  # [2]
+    along = jnp.stack([0.5 * reach, reach])  # [2]
+    side = jnp.asarray([-STEER_HALF_WIDTH, 0.0, STEER_HALF_WIDTH], jnp.float32)  # [3]
+    pts = xy + along[:, None, None] * fwd + side[None, :, None] * left  # [2, 3, 2]
+    pts = jnp.concatenate([pts.reshape(-1, 2), jnp.full((6, 1), STEER_PROBE_Z)], -1)  # [6, 3]
+    inside = jnp.all(jnp.abs(pts[:, None] - boxes.center) <= boxes.half, -1)  # [6, NP]
+    return jnp.any(inside & boxes.mask)
+
+
+def trunk_yaw(qpos: jax.Array) -> jax.Array:
+    """[...] yaw of the free joint's quaternion (wxyz at qpos[..., 3:7])."""
+    w, x, y, z = qpos[..., 3], qpos[..., 4], qpos[..., 5], qpos[..., 6]
+    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
 class Stats(NamedTuple):
     """Sums over alive envs and post-warm-up steps, per fixed command k (command_table row)."""
 
@@ -192,6 +231,7 @@ class EnvBatch(NamedTuple):
     dom: E.DomainParams  # leaves [B, ...]
     boxes: physics.CollisionBoxes  # [B, NP, ...]
     switching: jax.Array  # [B] bool: the command changes every switch_s
+    steered: jax.Array  # [B] bool: forward with the wall reflex (``obstacle_ahead``)
 
 
 def _zero_stats() -> Stats:
@@ -210,14 +250,18 @@ def make_reset(env: E.JoystickEnv):
         carry = Carry(
             data=s.pipeline_state,
             last_act=jnp.zeros((b, P.ACTION_SIZE), jnp.float32),
-            cmd_idx=jnp.where(modes == SWITCHING, 0, modes).astype(jnp.int32),
+            cmd_idx=jnp.where((modes == SWITCHING) | (modes == STEERED), 0, modes).astype(
+                jnp.int32
+            ),
             fell=jnp.zeros(b, bool),
             fell_env=jnp.zeros(b, bool),
             t=jnp.int32(0),
             key=k_run,
             stats=_zero_stats(),
         )
-        return carry, EnvBatch(s.info["domain"], s.info["boxes"], modes == SWITCHING)
+        return carry, EnvBatch(
+            s.info["domain"], s.info["boxes"], modes == SWITCHING, modes == STEERED
+        )
 
     return reset
 
@@ -268,6 +312,11 @@ def make_rollout(env: E.JoystickEnv, warmup_steps: int = 0):
             new_idx = jax.random.randint(k_sw, c.cmd_idx.shape, 0, 3)
             switch_now = batch.switching & (c.t % switch_steps == 0)
             idx = jnp.where(switch_now, new_idx, c.cmd_idx)  # [B]
+            reach = STEER_REACH + jnp.where(c.cmd_idx == 1, STEER_HYSTERESIS, 0.0)  # [B]
+            ahead = jax.vmap(obstacle_ahead)(
+                c.data.qpos[:, :2], trunk_yaw(c.data.qpos), batch.boxes, reach
+            )  # [B]
+            idx = jnp.where(batch.steered, jnp.where(ahead, 1, 0), idx).astype(jnp.int32)
             cmd = table[idx]  # [B, 3]
             data, act = jax.vmap(
                 lambda d, a, cc, dm, bx: one_env(params, d, a, cc, dm, bx, use_policy)
@@ -360,7 +409,12 @@ def summarize(
             sum(wi * per[MODES[k]]["tracking_err"] for wi, k in zip(w, moving))
         )
         row["step_err"] = float(s.step_err[moving].sum() / n[moving].sum())
-        if mode != "switching":
+        if mode == "forward_steered":
+            row["forward_tracking_err"] = (
+                per["forward"]["tracking_err"] if 0 in moving else float("nan")
+            )
+            row["turning_frac"] = float(n[1] / n[moving].sum())
+        elif mode != "switching":
             row["mean_vx_m_s"] = per[mode]["mean_vx_m_s"]
             row["mean_yaw_rate_rad_s"] = per[mode]["mean_yaw_rate_rad_s"]
     else:
@@ -646,6 +700,7 @@ def main(argv: list[str] | None = None) -> None:
                 "condition",
                 "command",
                 "tracking_err",
+                "forward_tracking_err",
                 "step_err",
                 "drift_m_s",
                 "stand_speed_m_s",
