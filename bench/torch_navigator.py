@@ -213,7 +213,9 @@ class Navigator(nn.Module):
         lang = self.bert(ids, mask)  # [B, L, H]
         vis = self.vision(rgb.flatten(0, 1), depth.flatten(0, 1)).view(b, t, -1)  # [B, T, H]
         lang_kv = self.step.language_kv(lang)
-        state, out = lang[:, 0], []
+        # a fresh [B, H] tensor: the strided view lang[:, 0] (stride L*H, kept by .contiguous()
+        # at B = 1) would fail torch.compile's stride guard on step 1 and compile Step twice
+        state, out = lang.new_empty(b, lang.shape[-1]).copy_(lang[:, 0]), []
         for i in range(t):
             state, logits = self.step(state, vis[:, i], lang_kv, mask)
             out.append(logits)
