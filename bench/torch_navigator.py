@@ -166,6 +166,13 @@ class LxrtLayer(nn.Module):
         return self.ln_f(x + self.fc2(F.gelu(self.fc1(x))))
 
 
+def _dense(x: torch.Tensor) -> torch.Tensor:
+    """``x`` copied to row-major strides, size-1 dims included (``.contiguous()`` keeps a [1, H]
+    view of stride L*H). Every recurrent state Step sees must have one layout, or
+    torch.compile's stride guard fails and compiles Step (and its backward) again."""
+    return x.clone(memory_format=torch.contiguous_format)
+
+
 class Step(nn.Module):
     """One recurrent step: state [B, H], visual [B, H] -> (new state [B, H], logits [B, A])."""
 
@@ -188,7 +195,7 @@ class Step(nn.Module):
         x = torch.stack([state, visual], dim=1)  # [B, 2, H]
         for layer, kv in zip(self.layers, lang_kv, strict=True):
             x = layer(x, kv, mask)
-        s = x[:, 0]
+        s = _dense(x[:, 0])
         return s, self.head(torch.tanh(self.pooler(s)))
 
 
@@ -213,9 +220,7 @@ class Navigator(nn.Module):
         lang = self.bert(ids, mask)  # [B, L, H]
         vis = self.vision(rgb.flatten(0, 1), depth.flatten(0, 1)).view(b, t, -1)  # [B, T, H]
         lang_kv = self.step.language_kv(lang)
-        # a fresh [B, H] tensor: the strided view lang[:, 0] (stride L*H, kept by .contiguous()
-        # at B = 1) would fail torch.compile's stride guard on step 1 and compile Step twice
-        state, out = lang.new_empty(b, lang.shape[-1]).copy_(lang[:, 0]), []
+        state, out = _dense(lang[:, 0]), []
         for i in range(t):
             state, logits = self.step(state, vis[:, i], lang_kv, mask)
             out.append(logits)

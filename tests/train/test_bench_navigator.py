@@ -51,3 +51,27 @@ def test_benchmark_smoke_small_cpu(tmp_path, monkeypatch):
     assert rows["jax"]["xla_cost_flops"] > 0
     assert doc["speedups"][0]["batch"] == 2 and "jax_over_torch_eager" in doc["speedups"][0]
     assert payload["rows"] == doc["rows"]
+
+
+def test_torch_step_inputs_have_one_layout_every_step():
+    """torch.compile guards on strides: if the first recurrent state had another layout than
+    the states Step returns (it was the strided view lang[:, 0]), Step would compile twice.
+    Recorded in eager mode: every call's (state, visual) strides equal the first call's."""
+    from bench import torch_navigator as tn
+
+    cfg = navigator.preset("small")
+    model = tn.Navigator(cfg).eval()
+    seen = []
+    real = model.step.forward
+
+    def record(state, visual, lang_kv, mask):
+        seen.append((state.stride(), visual.stride(), state.shape))
+        return real(state, visual, lang_kv, mask)
+
+    model.step.forward = record
+    for b in (1, 2):
+        seen.clear()
+        x = tn.synthetic_batch(cfg, b, 3, "cpu", channels_last=False)
+        with torch.no_grad():
+            model(x["ids"], x["lang_mask"], x["rgb"], x["depth"])
+        assert len(seen) == 3 and all(s == seen[0] for s in seen), (b, seen)
