@@ -305,6 +305,14 @@ def make_rollout(env: E.JoystickEnv, warmup_steps: int = 0):
         data = physics.control_step(w, data, ctrl, boxes)
         return data, act
 
+    def steer(c: Carry, batch: EnvBatch, idx: jax.Array) -> jax.Array:
+        """[B] int32: steered envs turn left while ``obstacle_ahead``, else go forward."""
+        reach = STEER_REACH + jnp.where(c.cmd_idx == 1, STEER_HYSTERESIS, 0.0)  # [B]
+        ahead = jax.vmap(obstacle_ahead)(
+            c.data.qpos[:, :2], trunk_yaw(c.data.qpos), batch.boxes, reach
+        )  # [B]
+        return jnp.where(batch.steered, jnp.where(ahead, 1, 0), idx).astype(jnp.int32)
+
     @functools.partial(jax.jit, static_argnames=("n_steps", "use_policy"))
     def rollout(params, carry: Carry, batch: EnvBatch, n_steps: int, use_policy: bool = True):
         def body(c: Carry, _: None) -> tuple[Carry, None]:
@@ -312,11 +320,9 @@ def make_rollout(env: E.JoystickEnv, warmup_steps: int = 0):
             new_idx = jax.random.randint(k_sw, c.cmd_idx.shape, 0, 3)
             switch_now = batch.switching & (c.t % switch_steps == 0)
             idx = jnp.where(switch_now, new_idx, c.cmd_idx)  # [B]
-            reach = STEER_REACH + jnp.where(c.cmd_idx == 1, STEER_HYSTERESIS, 0.0)  # [B]
-            ahead = jax.vmap(obstacle_ahead)(
-                c.data.qpos[:, :2], trunk_yaw(c.data.qpos), batch.boxes, reach
-            )  # [B]
-            idx = jnp.where(batch.steered, jnp.where(ahead, 1, 0), idx).astype(jnp.int32)
+            idx = jax.lax.cond(  # the probe runs only in a steered rollout (not in throughput)
+                jnp.any(batch.steered), lambda: steer(c, batch, idx), lambda: idx
+            )
             cmd = table[idx]  # [B, 3]
             data, act = jax.vmap(
                 lambda d, a, cc, dm, bx: one_env(params, d, a, cc, dm, bx, use_policy)
