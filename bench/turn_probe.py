@@ -19,8 +19,7 @@ from vln_jax.locomotion import policy as P
 
 
 def _yaw(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q[..., 3], q[..., 4], q[..., 5], q[..., 6]
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.asarray(L.trunk_yaw(q), np.float64)  # [N]
 
 
 def main(argv: list[str] | None = None) -> int:
