@@ -4,6 +4,7 @@
         --data DIR --split seen|unseen|long_horizon [--episodes N] [--batch B] [--out DIR]
         [--videos K] [--maps M] [--mount head|mast|head,mast] [--policy auto|standing|PATH]
         [--vocab vocab.txt] [--seed S] [--no-progress]
+        [--bank TRAIN_DATA [--bank-episodes 256] [--bank-capacity 4096]]
 
 --data: a dataset of evaluation episodes from ``experiments.generate_dataset`` (for unseen
 houses, generate it with another --seed than the training data: houses are seed * 1000003 + i).
@@ -13,6 +14,10 @@ long-horizon dataset and a 4-action checkpoint; seen / unseen need an R2R-style 
 3-action checkpoint. --policy auto: the dataset's locomotion policy (standing, or the shipped
 data/policies/go2_joystick/policy.npz). --mount: camera mount(s) to evaluate (default: the
 dataset's); results are broken down by mount (and by task length for long-horizon tasks).
+--bank: for a checkpoint trained with --memory short_long|combined, the long-term memory (MGDM):
+the checkpoint's visual tokens of --bank-episodes training episodes (in its training houses; an
+unseen-house evaluation refuses a bank holding evaluation houses) with the expert's actions,
+--bank-capacity of them kept, retrieved top-k by cosine similarity and blended into the logits.
 
 Writes DIR/results.json, results.md, config.json, maps/, videos/ and (navigator) attention/.
 Exit status 2 with an error naming the problem for bad input (before any rollout).
@@ -42,6 +47,9 @@ def parse(argv: list[str]):  # noqa: ANN201
     ap.add_argument("--policy", default="auto", help="locomotion policy: auto | standing | PATH.npz")
     ap.add_argument("--vocab", default="", help="the checkpoint's vocab.txt (default: found in its run folder)")
     ap.add_argument("--seed", type=int, default=0, help="rng of the random agent")
+    ap.add_argument("--bank", default="", help="a memory navigator's long-term bank: its native training dataset")
+    ap.add_argument("--bank-episodes", type=int, default=256, help="bank episodes (in the checkpoint's training houses)")
+    ap.add_argument("--bank-capacity", type=int, default=4096, help="bank entries (evenly spaced valid steps)")
     ap.add_argument("--no-progress", action="store_true")
     return ap.parse_args(argv)
 
@@ -63,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
         mounts = tuple(m for m in args.mount.split(",") if m)
         ecfg = EvalConfig(data=args.data, split=args.split, agent=agent, checkpoint=args.checkpoint or "",
                           episodes=args.episodes, batch=args.batch, out=out, videos=args.videos, maps=args.maps,
-                          mounts=mounts, policy=args.policy, vocab=args.vocab, seed=args.seed)
+                          mounts=mounts, policy=args.policy, vocab=args.vocab, seed=args.seed,
+                          bank=args.bank, bank_episodes=args.bank_episodes, bank_capacity=args.bank_capacity)
         res = evaluate(ecfg, progress=not args.no_progress)
     except (ConfigError, EvalError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -3,7 +3,8 @@
     python -m experiments.train_navigator --data DIR --out runs/nav \
         [--preset small|paper] [--iterations 1000] [--batch-size 8] [--val-every 100] \
         [--ckpt-every 100] [--seed 0] [--lr 1e-5] [--split episode|house] \
-        [--precision float32|bfloat16] [--t-max N] [--num-actions 3|4] [--render-batch 256]
+        [--precision float32|bfloat16] [--t-max N] [--num-actions 3|4] [--render-batch 256] \
+        [--memory none|short_long|topological|combined]
 
 --data DIR: a native dataset (DIR/manifest.json, written by experiments.generate_dataset:
 frames re-rendered from the stored camera poses, tokens and vocab.txt from the dataset, depth
@@ -12,6 +13,11 @@ long-horizon data; --num-actions defaults to the dataset's and must agree with i
 of VLN-Go2-Matterport episode folders (3 actions, a vocab trained on the instructions).
 Every episode is held in memory preprocessed; re-rendering is fast on a GPU, on CPU use small
 datasets.
+
+--memory: the navigator's memory variant (``NavigatorConfig.memory``, saved in the checkpoint's
+config, so ``experiments.evaluate`` and ``experiments.train_dagger --init`` pick it up).
+Teacher-forced training scans the same per-step memory update the closed-loop agent runs; the
+long-term bank is not used in training (it is built at evaluation: ``evaluate --bank``).
 
 Rerunning with the same --out resumes from its newest checkpoint. The batch is sharded over
 every local device (--batch-size is the global batch, divisible by the device count); for
@@ -49,6 +55,9 @@ def main(argv: list[str] | None = None) -> int:
                          "long-horizon; folders: 3)")
     ap.add_argument("--render-batch", type=int, default=256,
                     help="cameras per re-render call (native data)")
+    ap.add_argument("--memory", default="none", choices=("none", "short_long", "topological", "combined"),
+                    help="navigator memory variant (issue 7): MGDM short-term memory (+ the long-term bank "
+                         "at evaluation, experiments.evaluate --bank), the topological graph, or both")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
 
@@ -72,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
             num_actions = 4 if config_from_dict(load_manifest(args.data).config).long_horizon else 3
     ocfg = OptimConfig() if args.lr is None else OptimConfig(lr=args.lr)
     cfg = dataclasses.replace(preset(args.preset), compute_dtype=args.precision,
-                              num_actions=num_actions)
+                              num_actions=num_actions, memory=args.memory)
     out = train(cfg, args.data, args.out, iterations=args.iterations,
                 batch_size=args.batch_size, val_every=args.val_every, ckpt_every=args.ckpt_every,
                 seed=args.seed, progress=not args.no_progress, optim_cfg=ocfg,

@@ -38,9 +38,9 @@ def data(tmp_path_factory):
     return make_dataset(tmp_path_factory)
 
 
-def make_run(root: str, data_dir: str, num_actions: int = 3, train_houses=None) -> str:
+def make_run(root: str, data_dir: str, num_actions: int = 3, train_houses=None, memory: str = "none") -> str:
     """A navigator run folder (vocab.txt + checkpoints/ckpt_00000001) with random small-preset weights."""
-    ncfg = dataclasses.replace(navigator.preset("small"), num_actions=num_actions)
+    ncfg = dataclasses.replace(navigator.preset("small"), num_actions=num_actions, memory=memory)
     os.makedirs(root, exist_ok=True)
     shutil.copy(os.path.join(data_dir, S.VOCAB), os.path.join(root, "vocab.txt"))
     tok = Tokenizer.from_vocab(os.path.join(root, "vocab.txt"))

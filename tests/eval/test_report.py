@@ -38,6 +38,7 @@ def test_long_horizon_row_hand_computed():
     assert s["sr"] == 0.0 and s["isr"] == pytest.approx(1 / 3)
     assert s["csr"] == pytest.approx(1 / 3) and s["cgt"] == pytest.approx(0.2)
     assert s["tar"] == pytest.approx((1.0 + 1 - 4 / 6 + 0.5) / 3)
+    assert s["ne"] == pytest.approx((0.5 + 5.0 + 2.5) / 3)  # mean final NE of the subtasks reached
 
 
 def test_unreached_subtasks_are_failures_with_tar_zero():
@@ -47,6 +48,7 @@ def test_unreached_subtasks_are_failures_with_tar_zero():
     assert r["subtask_ne"][3] is None and r["subtask_gt"][3] is None and r["subtask_tar"][3] == 0.0
     s = R.lh_summary([r], d_s=1.0)
     assert s["isr"] == pytest.approx(1 / 4) and s["tar"] == pytest.approx((1.0 + 1 - 4 / 6 + 0.5 + 0.0) / 4)
+    assert s["ne"] == pytest.approx((0.5 + 5.0 + 2.5) / 3)  # the unreached subtask has no NE
 
 
 def test_r2r_rows_summary_breakdown_and_markdown(tmp_path):

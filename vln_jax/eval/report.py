@@ -38,7 +38,7 @@ R2R_KEYS = ("success", "oracle_success", "ne", "spl", "progress", "path_length",
 R2R_COLUMNS = (("SR", "success"), ("OSR", "oracle_success"), ("NE (m)", "ne"), ("SPL", "spl"),
                ("progress", "progress"), ("path (m)", "path_length"), ("fell", "fell"))
 LH_COLUMNS = (("SR", "sr"), ("ISR", "isr"), ("CSR", "csr"), ("CGT", "cgt"), ("TAR", "tar"),
-              ("path (m)", "path_length"), ("fell", "fell"))
+              ("NE (m)", "ne"), ("path (m)", "path_length"), ("fell", "fell"))
 
 
 def r2r_row(res: dict[str, Any], d_s: float) -> dict[str, float]:
@@ -92,6 +92,8 @@ def lh_summary(rows: Sequence[dict], d_s: float) -> dict[str, float]:
                                  [r["subtask_ne"] for r in rows], [r["subtask_gt"] for r in rows], d_s)
     for k in ("path_length", "fell", "collisions", "decisions"):
         out[k] = _mean(rows, k)
+    reached = [float(x) for r in rows for x in r["subtask_ne"] if x is not None]
+    out["ne"] = float(np.mean(reached)) if reached else None  # mean final NE of the subtasks reached
     out["episodes"] = len(rows)
     return out
 

@@ -43,6 +43,7 @@ from vln_jax.eval import closed_loop as cl
 from vln_jax.eval import episodes as E
 from vln_jax.eval import report as R
 from vln_jax.eval.episodes import EvalError
+from vln_jax.model import navigator
 from vln_jax.nav import env as nav
 from vln_jax.sim_jit import sim_jit
 from vln_jax.world import camera
@@ -54,10 +55,8 @@ DEFAULT_POLICY = "data/policies/go2_joystick/policy.npz"
 # where a run config records the houses of its training split (vln_jax.train.loop, native data)
 TRAIN_HOUSE_KEYS = (("train", "train_house_seeds"),)
 VAL_HOUSE_KEYS = (("train", "val_house_seeds"),)
-TURNING_NOTE = ("Known limitation: the shipped locomotion policy (data/policies/go2_joystick, 30M PPO steps) walks "
-                "forward about as commanded but turns at only ~35-50% of the commanded 0.5 rad/s, so one turn action "
-                "rotates ~0.07-0.1 rad instead of 0.2 rad and closed-loop turning is slow for every agent, the "
-                "oracle included (the expert data was recorded with the same policy).")
+POLICY_NOTE = ("Locomotion policy {name} (sha256 {sha}): its tracking error and falls per navigation command "
+               "are measured by `python -m experiments.benchmark locomotion` (bench/results/locomotion_quality_*.json).")
 
 
 @dataclass(frozen=True)
@@ -76,6 +75,9 @@ class EvalConfig:
     policy: str = "auto"  # locomotion policy .npz, "standing", or "auto" (the dataset's: standing or the shipped)
     vocab: str = ""  # the checkpoint's vocab.txt (default: found next to the checkpoint / its run)
     seed: int = 0  # rng of the random agent
+    bank: str = ""  # native training dataset of a memory navigator's long-term bank ("" = no bank)
+    bank_episodes: int = 256  # the bank's episodes (the first N in the checkpoint's training houses)
+    bank_capacity: int = 4096  # K bank entries (evenly spaced valid steps)
 
     def __post_init__(self) -> None:
         _check_choice(self, "split", SPLITS)
@@ -85,6 +87,11 @@ class EvalConfig:
         _check_int(self, "videos", 0, 1000)
         _check_int(self, "maps", 0, 10000)
         _check_int(self, "seed", 0, 2**31 - 1)
+        _check_int(self, "bank_episodes", 1, 10**6)
+        _check_int(self, "bank_capacity", 1, 1 << 20)
+        if self.bank and self.agent != "navigator":
+            raise ConfigError(f"eval.bank={self.bank!r}: only a memory navigator checkpoint uses a long-term "
+                              f"bank (agent={self.agent!r})")
         if not isinstance(self.mounts, tuple) or any(m not in C.CAMERA_MOUNTS for m in self.mounts):
             raise ConfigError(f"eval.mounts={self.mounts!r}: must be a tuple of {list(C.CAMERA_MOUNTS)}")
         if len(set(self.mounts)) != len(self.mounts):
@@ -366,7 +373,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
     if policy_name == "standing":
         notes.append("Standing locomotion policy (all-zero weights): the robot does not walk; a smoke run only.")
     else:
-        notes.append(TURNING_NOTE)
+        notes.append(POLICY_NOTE.format(name=policy_name, sha=policy_sha[:12]))
     nav_cfg = dcfg.nav
     if scale is not None and abs(scale - nav_cfg.action_scale) > 1e-9:
         notes.append(f"nav.action_scale {nav_cfg.action_scale} from the dataset config, {scale} in the policy file: "
@@ -377,6 +384,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
     n_dec = cl.num_decisions(nav_cfg) + (nav.MAX_SUBTASKS if lh else 0)
     # ---- agent, tokens --------------------------------------------------------------------
     params, tok = None, None
+    bank, bank_key, bank_doc = None, (), None
     if ecfg.agent == "navigator":
         from vln_jax.train.loop import load_navigator
 
@@ -386,8 +394,25 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
         if enc.num_truncated:
             notes.append(f"{enc.num_truncated} instructions were truncated to language.max_len="
                          f"{ncfg.language.max_len} tokens.")
-        agent = (cl.navigator_agent(ncfg, lh) if ncfg.memory == "none" else cl.memory_navigator_agent(ncfg, lh))
-        agent_key: tuple = ("navigator", ncfg, lh)
+        if ecfg.bank:
+            from vln_jax.eval.bank import BankError, bank_from_dataset
+
+            try:
+                bank, bank_doc = bank_from_dataset(
+                    params, ncfg, tok, ecfg.bank, train_seeds=train_seeds,
+                    eval_seeds=eval_seeds if ecfg.split != "seen" else None,
+                    episodes=ecfg.bank_episodes, capacity=ecfg.bank_capacity)
+            except BankError as e:
+                raise EvalError(str(e)) from None
+            notes.extend(bank_doc.pop("notes"))
+            log(f"long-term bank: {bank_doc['kept']} entries from {bank_doc['episodes']} episodes of {ecfg.bank}")
+            bank_key = (ecfg.bank, ecfg.bank_episodes, ecfg.bank_capacity, ckpt)
+        elif ncfg.uses_short:
+            notes.append(f"navigator.memory={ncfg.memory!r} without a long-term bank (pass --bank TRAIN_DATA): "
+                         f"the short-term memory only")
+        agent = (cl.navigator_agent(ncfg, lh) if ncfg.memory == "none"
+                 else cl.memory_navigator_agent(ncfg, lh, bank=bank))
+        agent_key: tuple = ("navigator", ncfg, lh) + bank_key
     else:
         ids, mask = E.dataset_tokens(eps)
         # one program for the three baselines: a second baseline in this process reuses it
@@ -482,6 +507,11 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
     timing["first_batch_s"] = max(v["first_batch_s"] for v in per_m)
     timing["episodes_per_s"] = float(np.mean([v["episodes_per_s"] for v in per_m]))
     timing["start_distance_max_error_m"] = max_d0_err
+    timing["peak_device_bytes"] = (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use")  # None on CPU
+    if ncfg is not None:  # the recurrent state + memory buffers one episode carries
+        lang = jax.ShapeDtypeStruct((ncfg.language.max_len, ncfg.language.hidden_size), jnp.float32)
+        timing["carry_bytes"] = int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(
+            jax.eval_shape(lambda lg: navigator.init_carry(lg, ncfg), lang))))
     # ---- metrics -------------------------------------------------------------------------
     summary = R.summarize(rows, lh, d_s)
     exp_rows = [dict(expert_row(e, lh, d_s), mount=dcfg.nav.camera.mount) for e in eps]
@@ -553,7 +583,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
         "episodes": n, "available": split.available, "long_horizon": lh, "success_distance": d_s,
         "decisions": n_dec, "mounts": list(mounts), "policy": policy_name, "houses": houses_doc,
         "summary": summary, "expert_recorded": expert, "timing": timing, "notes": notes, "files": files,
-        "load_errors": split.errors, "per_episode": rows, "wall_s": time.perf_counter() - t_start,
+        "load_errors": split.errors, "bank": bank_doc, "per_episode": rows, "wall_s": time.perf_counter() - t_start,
     }
     R.write_json(os.path.join(ecfg.out, "results.json"), results)
     R.write_markdown(os.path.join(ecfg.out, "results.md"), results)

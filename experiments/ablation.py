@@ -1,0 +1,239 @@
+"""Issue 7's experiment table: teacher forcing vs on-policy imitation vs memory, on one unseen split.
+
+    python -m experiments.ablation --out DIR [--tasks r2r,long_horizon]
+        [--rows baseline,dagger,short_long,topological,combined] [--train-episodes 869]
+        [--eval-episodes 1000] [--preset small|paper] [--world paper|small] [--iterations 300]
+        [--batch-size 16] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
+        [--dagger-train-steps 8] [--gen-batch 1024] [--eval-batch 256] [--train-houses 64]
+        [--eval-houses 16] [--bank-episodes 256] [--policy auto|standing|PATH] [--dry-run]
+        [-- generate_dataset config overrides, e.g. task.max_distance=2.5]
+
+For every task (R2R-style episodes scored on unseen houses; long-horizon tasks) it generates a
+training set (``--seed 0``, ``--train-houses`` houses) and an evaluation set in other houses
+(``--seed 1``: house seeds never overlap), then for every row trains and evaluates a navigator
+closed loop on the same evaluation episodes:
+
+- ``baseline``: teacher forcing, single recurrent state (``experiments.train_navigator``);
+- ``dagger``: the baseline checkpoint, then on-policy imitation (``experiments.train_dagger
+  --init``; ``--dagger-schedule dagger``: beta-mixture rollouts labelled by the expert, aggregated,
+  retrained; ``alternating`` / ``two_stage``: LH-VLN's schedules);
+- ``short_long``: teacher forcing with MGDM's short-term memory, evaluated with its long-term bank
+  (``evaluate --bank``: the training set's frames);
+- ``topological``: teacher forcing with the topological-graph memory;
+- ``combined``: both memories, then DAgger, evaluated with the bank.
+
+Every step is one runner process (``python -m experiments.<runner>``) with its log in
+``DIR/logs/<step>.log``; a finished step leaves ``DIR/steps/<step>.json`` (rc, seconds) and is
+skipped when the command is run again, so a killed run resumes at the step it was in
+(generation and teacher-forced training resume inside the step; a DAgger step restarts).
+A ``dagger`` row needs the ``baseline`` row's checkpoint (it is trained first even when only
+``dagger`` is asked for). Writes ``DIR/table.md`` and ``DIR/table.json`` (``--table-only``
+rebuilds them from the reports already there; several DIRs from separate runs merge with
+``--merge DIR ...``) and ``DIR/config.json``; every training run's log.jsonl, plots and config are copied to
+``DIR/runs/``. Datasets and checkpoints go under ``--work`` (default ``DIR/work``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+ROWS = ("baseline", "dagger", "short_long", "topological", "combined")
+TASKS = ("r2r", "long_horizon")
+EVAL_SPLIT = {"r2r": "unseen", "long_horizon": "long_horizon"}
+KEPT_FILES = ("log.jsonl", "loss.png", "actions.png", "confusion.json", "config.json")
+
+
+@dataclass(frozen=True)
+class Row:
+    memory: str  # NavigatorConfig.memory of the teacher-forced stage
+    dagger: bool  # on-policy stage after it (two_stage: --init the teacher-forced checkpoint)
+    bank: bool  # long-term bank at evaluation
+    tf_of: str  # the row whose teacher-forced run this row starts from ("" = its own)
+
+
+ROW_SPECS = {
+    "baseline": Row("none", False, False, ""),
+    "dagger": Row("none", True, False, "baseline"),
+    "short_long": Row("short_long", False, True, ""),
+    "topological": Row("topological", False, False, ""),
+    "combined": Row("combined", True, True, ""),
+}
+
+
+@dataclass(frozen=True)
+class Step:
+    name: str  # unique; DIR/steps/<name>.json when done
+    argv: tuple[str, ...]  # the runner's command line after ``python -m``
+    clear: str = ""  # a folder removed before the step starts (a partial DAgger run)
+    keep: str = ""  # a run folder whose logs / plots / config are copied to OUT/runs/<its name>
+
+
+def _csv(s: str, allowed: tuple[str, ...], flag: str) -> tuple[str, ...]:
+    items = tuple(x for x in s.split(",") if x)
+    bad = [x for x in items if x not in allowed]
+    if bad or not items:
+        raise SystemExit(f"error: {flag} {s!r}: accepted values are {list(allowed)} (comma-separated)")
+    return items
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m experiments.ablation", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
+    ap.add_argument("--out", required=True, help="report folder (table, logs, step markers)")
+    ap.add_argument("--work", default="", help="datasets and checkpoints (default OUT/work)")
+    ap.add_argument("--tasks", default="r2r,long_horizon")
+    ap.add_argument("--rows", default=",".join(ROWS))
+    ap.add_argument("--train-episodes", type=int, default=869)
+    ap.add_argument("--eval-episodes", type=int, default=1000)
+    ap.add_argument("--preset", default="small", choices=("small", "paper"), help="navigator preset")
+    ap.add_argument("--world", default="paper", choices=("small", "paper"), help="world preset (camera)")
+    ap.add_argument("--iterations", type=int, default=300, help="teacher-forced iterations")
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--dagger-schedule", default="dagger", choices=("dagger", "alternating", "two_stage"),
+                    help="on-policy schedule of the dagger / combined rows (from the teacher-forced checkpoint)")
+    ap.add_argument("--dagger-iterations", type=int, default=10)
+    ap.add_argument("--dagger-rollout-batch", type=int, default=64)
+    ap.add_argument("--dagger-train-steps", type=int, default=8)
+    ap.add_argument("--dagger-buffer", type=int, default=256, help="DAgger aggregation buffer (episodes)")
+    ap.add_argument("--gen-batch", type=int, default=1024)
+    ap.add_argument("--eval-batch", type=int, default=256)
+    ap.add_argument("--train-houses", type=int, default=64)
+    ap.add_argument("--eval-houses", type=int, default=16)
+    ap.add_argument("--bank-episodes", type=int, default=256)
+    ap.add_argument("--policy", default="auto", help="locomotion policy: auto | standing | PATH.npz")
+    ap.add_argument("--dry-run", action="store_true", help="print the steps, run nothing")
+    ap.add_argument("--table-only", action="store_true", help="rebuild the table from the reports in OUT")
+    ap.add_argument("--merge", nargs="*", default=[], help="other ablation OUT folders to merge into the table")
+    ap.add_argument("overrides", nargs="*", help="generate_dataset config overrides (after --)")
+    args = ap.parse_args(argv)
+    args.tasks = _csv(args.tasks, TASKS, "--tasks")
+    args.rows = _csv(args.rows, ROWS, "--rows")
+    for k in ("train_episodes", "eval_episodes", "iterations", "batch_size", "dagger_iterations",
+              "dagger_rollout_batch", "dagger_train_steps", "dagger_buffer", "gen_batch", "eval_batch",
+              "train_houses", "eval_houses", "bank_episodes"):
+        if getattr(args, k) < 1:
+            raise SystemExit(f"error: --{k.replace('_', '-')}={getattr(args, k)}: must be an integer >= 1")
+    args.work = args.work or os.path.join(args.out, "work")
+    return args
+
+
+def plan(args: argparse.Namespace) -> list[Step]:
+    """The steps of the run, in order (generation, then per row: teacher forcing, DAgger, evaluation)."""
+    w = args.work
+    steps: list[Step] = []
+    for task in args.tasks:
+        train_d, eval_d = os.path.join(w, f"{task}_train"), os.path.join(w, f"{task}_eval")
+        for name, n, d, seed, houses in (("train", args.train_episodes, train_d, 0, args.train_houses),
+                                          ("eval", args.eval_episodes, eval_d, 1, args.eval_houses)):
+            steps.append(Step(f"{task}.gen_{name}", (
+                "experiments.generate_dataset", "--episodes", str(n), "--out", d, "--task", task,
+                "--seed", str(seed), "--houses", str(houses), "--batch", str(args.gen_batch), "--preset",
+                args.world, *(() if args.policy == "auto" else ("--policy", args.policy)), "--no-progress",
+                *args.overrides)))
+        rows = list(args.rows)
+        for r in args.rows:  # a row built on another's teacher-forced run needs that row too
+            dep = ROW_SPECS[r].tf_of
+            if dep and dep not in rows:
+                rows.insert(rows.index(r), dep)
+        for r in rows:
+            spec = ROW_SPECS[r]
+            tf = tf_run(args, task, r)
+            if not spec.tf_of:
+                steps.append(Step(f"{task}.{r}.train", (
+                    "experiments.train_navigator", "--data", train_d, "--out", tf, "--preset", args.preset,
+                    "--iterations", str(args.iterations), "--batch-size", str(args.batch_size),
+                    "--memory", spec.memory, "--no-progress"), keep=tf))
+            final = tf
+            if spec.dagger:
+                final = os.path.join(w, f"{task}.{r}.dagger")
+                steps.append(Step(f"{task}.{r}.dagger", (
+                    "experiments.train_dagger", "--data", train_d, "--out", final, "--init", os.path.join(tf, "checkpoints", "best"),
+                    "--episodes", str(args.train_episodes), "--policy", args.policy, "--schedule", args.dagger_schedule,
+                    "--iterations", str(args.dagger_iterations),
+                    "--rollout-batch", str(args.dagger_rollout_batch), "--train-steps", str(args.dagger_train_steps),
+                    "--buffer-capacity", str(args.dagger_buffer), "--batch-size", str(args.batch_size),
+                    "--no-progress"), clear=final, keep=final))
+            ev = ["experiments.evaluate", "--checkpoint", final, "--data", eval_d, "--split", EVAL_SPLIT[task],
+                  "--episodes", str(args.eval_episodes), "--batch", str(args.eval_batch), "--policy", args.policy,
+                  "--out", os.path.join(args.out, "eval", f"{task}.{r}"), "--videos", "1", "--maps", "2",
+                  "--no-progress"]
+            if spec.bank:
+                ev += ["--bank", train_d, "--bank-episodes", str(args.bank_episodes)]
+            if r in args.rows:
+                steps.append(Step(f"{task}.{r}.eval", tuple(ev)))
+    return steps
+
+
+def tf_run(args: argparse.Namespace, task: str, row: str) -> str:
+    """The teacher-forced run folder a row starts from."""
+    return os.path.join(args.work, f"{task}.{ROW_SPECS[row].tf_of or row}.tf")
+
+
+def run_step(step: Step, out: str, log=print) -> dict:  # noqa: ANN001
+    """Run one step unless its marker says it is done; returns the marker."""
+    marker = os.path.join(out, "steps", f"{step.name}.json")
+    if os.path.exists(marker):
+        done = json.load(open(marker))
+        log(f"{step.name}: done ({done['seconds']:.0f} s), skipped")
+        return done
+    if step.clear and os.path.isdir(step.clear):
+        shutil.rmtree(step.clear)  # a DAgger run cannot resume: start it again
+    os.makedirs(os.path.join(out, "logs"), exist_ok=True)
+    logp = os.path.join(out, "logs", f"{step.name}.log")
+    t0 = time.perf_counter()
+    with open(logp, "w") as f:
+        rc = subprocess.call([sys.executable, "-m", *step.argv], stdout=f, stderr=subprocess.STDOUT)
+    sec = time.perf_counter() - t0
+    tail = open(logp).read().strip().splitlines()[-1:] or [""]
+    log(f"{step.name}: rc={rc} {sec:.0f} s  {tail[0][:160]}")
+    if rc != 0:
+        raise RuntimeError(f"step {step.name} failed (rc={rc}); its log: {logp}")
+    if step.keep:  # the checkpoints stay in --work; the small files travel with OUT
+        dst = os.path.join(out, "runs", os.path.basename(os.path.normpath(step.keep)))
+        os.makedirs(dst, exist_ok=True)
+        for f in KEPT_FILES:
+            if os.path.exists(os.path.join(step.keep, f)):
+                shutil.copy(os.path.join(step.keep, f), dst)
+    done = {"name": step.name, "rc": rc, "seconds": sec, "argv": list(step.argv)}
+    os.makedirs(os.path.dirname(marker), exist_ok=True)
+    tmp = marker + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(done, f, indent=1)
+    os.replace(tmp, marker)
+    return done
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(sys.argv[1:] if argv is None else argv)
+    from vln_jax.eval import ablation_table as T
+
+    if not args.table_only:
+        steps = plan(args)
+        if args.dry_run:
+            for s in steps:
+                print(s.name, "python -m", " ".join(s.argv))
+            return 0
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "config.json"), "w") as f:
+            json.dump({k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()}, f, indent=1)
+        try:
+            for s in steps:
+                run_step(s, args.out)
+        except RuntimeError as e:
+            print(f"error: {e}", file=sys.stderr)
+            T.write_table([args.out, *args.merge], args.out)
+            return 1
+    table = T.write_table([args.out, *args.merge], args.out)
+    print(open(os.path.join(args.out, "table.md")).read() if table["rows"] else "no evaluation reports yet")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,141 @@
+"""``python -m experiments.ablation`` (issue 7's experiment table) without running the heavy
+runners: the step plan (row dependencies, DAgger from the teacher-forced checkpoint, the bank
+only for the MGDM rows, one shared evaluation dataset), the resume / skip / failure semantics of
+a step, and the table built from hand-written reports (SR deltas, cost columns, the
+long-horizon breakdown, the warning when rows were evaluated on different datasets)."""
+
+import json
+import os
+
+import pytest
+
+from experiments import ablation as A
+from vln_jax.eval import ablation_table as T
+
+
+def steps_of(argv):
+    return {s.name: s for s in A.plan(A.parse(argv))}
+
+
+def flag(step, name):
+    return step.argv[step.argv.index(name) + 1]
+
+
+def test_plan_rows_and_dependencies(tmp_path):
+    out = str(tmp_path / "o")
+    st = steps_of(["--out", out, "--tasks", "r2r", "--rows", "dagger,short_long,combined"])
+    names = list(st)
+    # the dagger row needs the baseline's teacher-forced run, which is trained but not evaluated
+    assert names[:3] == ["r2r.gen_train", "r2r.gen_eval", "r2r.baseline.train"]
+    assert "r2r.baseline.eval" not in st and "r2r.dagger.train" not in st
+    d = st["r2r.dagger.dagger"]
+    assert flag(d, "--init") == os.path.join(out, "work", "r2r.baseline.tf", "checkpoints", "best")
+    assert d.clear == d.keep == flag(d, "--out") and flag(d, "--schedule") == "dagger"
+    assert flag(st["r2r.dagger.eval"], "--checkpoint") == flag(d, "--out")
+    assert flag(st["r2r.short_long.train"], "--memory") == "short_long"
+    assert flag(st["r2r.combined.train"], "--memory") == "combined"
+    assert flag(st["r2r.combined.dagger"], "--init").startswith(os.path.join(out, "work", "r2r.combined.tf"))
+    # the bank (training data) only for the MGDM rows; every row on the same evaluation data
+    assert flag(st["r2r.short_long.eval"], "--bank") == flag(st["r2r.baseline.train"], "--data")
+    assert "--bank" not in st["r2r.dagger.eval"].argv
+    evals = [s for s in st.values() if s.name.endswith(".eval")]
+    assert len({flag(s, "--data") for s in evals}) == 1 and {flag(s, "--split") for s in evals} == {"unseen"}
+    gen = st["r2r.gen_eval"]
+    assert flag(gen, "--seed") == "1" and flag(st["r2r.gen_train"], "--seed") == "0"
+    assert "--policy" not in gen.argv  # auto: generate_dataset's default (the shipped policy)
+
+
+def test_plan_long_horizon_and_overrides(tmp_path):
+    st = steps_of(["--out", str(tmp_path), "--tasks", "long_horizon", "--rows", "topological", "--policy",
+                   "standing", "--", "task.max_distance=2.5"])
+    assert list(st) == ["long_horizon.gen_train", "long_horizon.gen_eval", "long_horizon.topological.train",
+                        "long_horizon.topological.eval"]
+    assert st["long_horizon.gen_train"].argv[-1] == "task.max_distance=2.5"
+    assert flag(st["long_horizon.gen_train"], "--task") == "long_horizon"
+    assert flag(st["long_horizon.topological.eval"], "--split") == "long_horizon"
+    assert flag(st["long_horizon.topological.eval"], "--policy") == "standing"
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["--rows", "baseline,memory"], "--rows"),
+    (["--tasks", "vln"], "--tasks"),
+    (["--iterations", "0"], "--iterations=0"),
+])
+def test_bad_flags_name_the_flag(tmp_path, argv, msg, capsys):
+    with pytest.raises(SystemExit) as e:
+        A.parse(["--out", str(tmp_path), *argv])
+    assert msg in str(e.value)
+
+
+def test_step_runs_once_then_is_skipped_and_failures_leave_no_marker(tmp_path):
+    out = str(tmp_path / "o")
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "log.jsonl").write_text('{"kind": "train", "samples_per_s": 3.0}\n')
+    stale = tmp_path / "stale"
+    stale.mkdir()
+    (stale / "x").write_text("partial")
+    ok = A.Step("t.ok", ("platform",), clear=str(stale), keep=str(run_dir))
+    logs = []
+    done = A.run_step(ok, out, logs.append)
+    assert done["rc"] == 0 and not stale.exists()  # cleared before the step ran
+    assert os.path.exists(os.path.join(out, "runs", "run", "log.jsonl"))
+    assert os.path.getsize(os.path.join(out, "logs", "t.ok.log")) > 0
+    again = A.run_step(ok, out, logs.append)
+    assert again == done and "skipped" in logs[-1]
+    bad = A.Step("t.bad", ("vln_jax_no_such_module",))
+    with pytest.raises(RuntimeError, match="t.bad failed"):
+        A.run_step(bad, out, logs.append)
+    assert not os.path.exists(os.path.join(out, "steps", "t.bad.json"))
+
+
+def fake_report(root, task, row, overall, lh=False, hash_="h" * 64, by_len=None):
+    d = os.path.join(root, "eval", f"{task}.{row}")
+    os.makedirs(d, exist_ok=True)
+    summary = {"overall": overall, "by_mount": {"head": overall}}
+    if lh:
+        summary["by_task_length"] = by_len or {"2": overall}
+    res = {"agent": f"navigator_{row}", "split": "long_horizon" if lh else "unseen", "episodes": 1000,
+           "long_horizon": lh, "dataset_hash": hash_, "summary": summary,
+           "timing": {"device": "NVIDIA H100", "episodes_per_s": 12.5, "peak_device_bytes": 3 * 2**30,
+                      "carry_bytes": 2048}}
+    with open(os.path.join(d, "results.json"), "w") as f:
+        json.dump(res, f)
+    os.makedirs(os.path.join(root, "steps"), exist_ok=True)
+    with open(os.path.join(root, "steps", f"{task}.{row}.eval.json"), "w") as f:
+        json.dump({"seconds": 40.0}, f)
+
+
+def test_table_from_reports(tmp_path):
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    r2r = {"oracle_success": 0.5, "ne": 2.0, "spl": 0.3, "progress": 0.4, "fell": 0.0, "episodes": 1000}
+    fake_report(a, "r2r", "baseline", dict(r2r, success=0.25))
+    fake_report(a, "r2r", "dagger", dict(r2r, success=0.10))  # replaced by folder b's
+    fake_report(b, "r2r", "dagger", dict(r2r, success=0.45))
+    os.makedirs(os.path.join(a, "runs", "r2r.baseline.tf"))
+    with open(os.path.join(a, "runs", "r2r.baseline.tf", "log.jsonl"), "w") as f:
+        for sps in (1.0, 2.0, 10.0, 20.0, 30.0):  # the first two (compile) are skipped: median 20
+            f.write(json.dumps({"kind": "train", "samples_per_s": sps}) + "\n")
+        f.write(json.dumps({"kind": "val", "loss": 1.0}) + "\n")
+    with open(os.path.join(a, "steps", "r2r.baseline.train.json"), "w") as f:
+        json.dump({"seconds": 120.0}, f)
+    lh = {"sr": 0.05, "isr": 0.3, "csr": 0.2, "cgt": 0.25, "tar": 0.4, "ne": 3.0, "tasks": 10}
+    fake_report(a, "long_horizon", "topological", lh, lh=True, by_len={"2": dict(lh, tasks=4), "3": dict(lh, tasks=6)})
+    doc = T.write_table([a, b], str(tmp_path / "t"))
+    assert len(doc["rows"]) == 3
+    md = open(str(tmp_path / "t" / "table.md")).read()
+    base = next(r for r in doc["rows"] if r["row"] == "baseline")
+    assert base["cost"]["train_samples_per_s"] == 20.0 and base["cost"]["train_s"] == 120.0
+    assert base["cost"]["eval_peak_gib"] == 3.0 and base["cost"]["carry_kib"] == 2.0
+    dag = next(r for r in doc["rows"] if r["row"] == "dagger")
+    assert dag["folder"] == b and dag["cost"]["train_s"] is None  # b holds no baseline training marker
+    # SR - baseline in points: 0.45 - 0.25 = 20
+    assert "| + on-policy imitation (DAgger) | 1000 | 0.450 | 0.500 | 2.000 | 0.300 | 0.400 | 0.000 | 20.000 |" in md
+    assert "| baseline (teacher forcing, single state) | 1000 | 0.250 |" in md
+    assert "### long_horizon" in md and "| topological | 3 subtasks | 6 | 0.050 |" in md
+    assert "| topological | mount=head | 10 |" in md and "Warning" not in md
+    # rows evaluated on different datasets are flagged
+    fake_report(b, "r2r", "baseline", dict(r2r, success=0.25), hash_="g" * 64)
+    fake_report(b, "r2r", "dagger", dict(r2r, success=0.45), hash_="f" * 64)
+    T.write_table([b], str(tmp_path / "t2"))
+    assert "not comparable" in open(str(tmp_path / "t2" / "table.md")).read()

@@ -1,0 +1,157 @@
+"""The issue-7 experiment table from the reports of ``experiments.ablation`` runs.
+
+Each run folder holds ``eval/<task>.<row>/results.json`` (``experiments.evaluate``),
+``steps/<step>.json`` (the step's wall seconds) and ``runs/<task>.<row>.<stage>/log.jsonl``
+(teacher-forced training: samples/s per iteration). :func:`collect` reads them (a later folder's
+report of the same task and row replaces an earlier one), :func:`write_table` writes
+``table.json`` and ``table.md``: per task one row per variant with its metrics on the shared
+evaluation split, SR minus the baseline's, and the cost (teacher-forced training samples/s,
+the training and DAgger wall seconds, closed-loop episodes/s, peak device memory of the
+evaluation, the bytes of recurrent state + memory one episode carries); long-horizon tasks also
+get the breakdown by task length (2/3/4 subtasks) and camera mount.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+import numpy as np
+
+ROW_ORDER = ("baseline", "dagger", "short_long", "topological", "combined")
+ROW_LABEL = {
+    "baseline": "baseline (teacher forcing, single state)",
+    "dagger": "+ on-policy imitation (DAgger)",
+    "short_long": "+ short/long-term memory (MGDM)",
+    "topological": "+ topological memory",
+    "combined": "combined (both memories + DAgger)",
+}
+R2R_METRICS = (("SR", "success"), ("OSR", "oracle_success"), ("NE (m)", "ne"), ("SPL", "spl"),
+               ("progress", "progress"), ("fell", "fell"))
+LH_METRICS = (("SR", "sr"), ("ISR", "isr"), ("CSR", "csr"), ("CGT", "cgt"), ("TAR", "tar"), ("NE (m)", "ne"))
+COST = (("train samples/s", "train_samples_per_s"), ("train s", "train_s"), ("DAgger s", "dagger_s"),
+        ("eval episodes/s", "eval_episodes_per_s"), ("eval peak GiB", "eval_peak_gib"),
+        ("carry KiB", "carry_kib"))
+
+
+def _load(path: str) -> Any:
+    with open(path) as f:
+        return json.load(f)
+
+
+def train_samples_per_s(log_path: str, skip: int = 2) -> float | None:
+    """Median samples/s of the teacher-forced iterations after the first ``skip`` (compile)."""
+    if not os.path.exists(log_path):
+        return None
+    sps = [r["samples_per_s"] for r in map(json.loads, open(log_path)) if r.get("kind") == "train"]
+    sps = sps[skip:] or sps
+    return float(np.median(sps)) if sps else None
+
+
+def collect(folders: list[str]) -> dict[tuple[str, str], dict[str, Any]]:
+    """``{(task, row): entry}`` over the run folders (later folders win)."""
+    out: dict[tuple[str, str], dict[str, Any]] = {}
+    for d in folders:
+        ev = os.path.join(d, "eval")
+        if not os.path.isdir(ev):
+            continue
+        for name in sorted(os.listdir(ev)):
+            p = os.path.join(ev, name, "results.json")
+            if "." not in name or not os.path.exists(p):
+                continue
+            task, row = name.split(".", 1)
+            res = _load(p)
+            steps = os.path.join(d, "steps")
+            secs = {}
+            for stage in ("train", "dagger", "eval"):
+                m = os.path.join(steps, f"{task}.{row}.{stage}.json")
+                secs[stage] = _load(m)["seconds"] if os.path.exists(m) else None
+            tf_row = "baseline" if row == "dagger" else row
+            if secs["train"] is None and row == "dagger":
+                m = os.path.join(steps, f"{task}.baseline.train.json")
+                secs["train"] = _load(m)["seconds"] if os.path.exists(m) else None
+            t = res.get("timing", {})
+            peak = t.get("peak_device_bytes")
+            carry = t.get("carry_bytes")
+            out[(task, row)] = {
+                "task": task, "row": row, "folder": d, "agent": res["agent"], "split": res["split"],
+                "episodes": res["episodes"], "long_horizon": res["long_horizon"],
+                "dataset_hash": res["dataset_hash"], "device": t.get("device"), "summary": res["summary"],
+                "bank": res.get("bank"),
+                "cost": {"train_samples_per_s": train_samples_per_s(
+                            os.path.join(d, "runs", f"{task}.{tf_row}.tf", "log.jsonl")),
+                         "train_s": secs["train"], "dagger_s": secs["dagger"],
+                         "eval_episodes_per_s": t.get("episodes_per_s"),
+                         "eval_peak_gib": None if peak is None else peak / 2**30,
+                         "carry_kib": None if carry is None else carry / 1024},
+            }
+    return out
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.3f}" if abs(v) < 100 else f"{v:.0f}"
+    return str(v)
+
+
+def _md(header: list[str], body: list[list[Any]]) -> list[str]:
+    return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+            + ["| " + " | ".join(_fmt(v) for v in r) + " |" for r in body])
+
+
+def task_tables(entries: dict[tuple[str, str], dict[str, Any]], task: str) -> list[str]:
+    rows = [entries[(task, r)] for r in ROW_ORDER if (task, r) in entries]
+    if not rows:
+        return []
+    lh = rows[0]["long_horizon"]
+    metrics = LH_METRICS if lh else R2R_METRICS
+    sr_key = "sr" if lh else "success"
+    base = entries.get((task, "baseline"))
+    base_sr = base["summary"]["overall"][sr_key] if base else None
+    hashes = {e["dataset_hash"] for e in rows}
+    lines = [f"### {task}: {rows[0]['split']} split, {rows[0]['episodes']} episodes per row", ""]
+    if len(hashes) > 1:
+        lines += [f"**Warning: the rows were evaluated on {len(hashes)} different datasets** "
+                  f"(dataset_hash {sorted(h[:12] for h in hashes)}); they are not comparable.", ""]
+    header = ["variant", "episodes", *[c for c, _ in metrics], "SR - baseline (pts)", *[c for c, _ in COST]]
+    body = []
+    for e in rows:
+        o = e["summary"]["overall"]
+        d_sr = None if base_sr is None else 100.0 * (o[sr_key] - base_sr)
+        body.append([ROW_LABEL[e["row"]], e["episodes"], *[o.get(k) for _, k in metrics], d_sr,
+                     *[e["cost"][k] for _, k in COST]])
+    lines += _md(header, body)
+    if lh:
+        lines += ["", f"{task} by task length and camera mount:", ""]
+        hb = ["variant", "group", "tasks", *[c for c, _ in LH_METRICS]]
+        bb = []
+        for e in rows:
+            s = e["summary"]
+            for k, v in s.get("by_task_length", {}).items():
+                bb.append([e["row"], f"{k} subtasks", v.get("tasks"), *[v.get(m) for _, m in LH_METRICS]])
+            for k, v in s["by_mount"].items():
+                bb.append([e["row"], f"mount={k}", v.get("tasks"), *[v.get(m) for _, m in LH_METRICS]])
+        lines += _md(hb, bb)
+    devices = sorted({str(e["device"]) for e in rows})
+    lines += ["", f"Device: {', '.join(devices)}. Run folders: "
+              f"{', '.join(sorted({os.path.basename(os.path.normpath(e['folder'])) for e in rows}))}.", ""]
+    return lines
+
+
+def write_table(folders: list[str], out: str) -> dict[str, Any]:
+    """Collect the reports of ``folders`` and write ``out/table.json`` and ``out/table.md``."""
+    entries = collect(folders)
+    tasks = sorted({t for t, _ in entries}, key=lambda t: (t != "r2r", t))
+    lines = ["# On-policy imitation and memory (issue 7)", ""]
+    for t in tasks:
+        lines += task_tables(entries, t)
+    os.makedirs(out, exist_ok=True)
+    doc = {"folders": folders, "rows": [entries[k] for k in sorted(entries)]}
+    with open(os.path.join(out, "table.json"), "w") as f:
+        json.dump(doc, f, indent=1)
+    with open(os.path.join(out, "table.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return doc
