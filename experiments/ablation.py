@@ -3,7 +3,7 @@
     python -m experiments.ablation --out DIR [--tasks r2r,long_horizon]
         [--rows baseline,dagger,short_long,topological,combined] [--train-episodes 869]
         [--eval-episodes 1000] [--preset small|paper] [--world paper|small] [--iterations 300]
-        [--batch-size 16] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
+        [--batch-size 16] [--lr LR] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
         [--dagger-train-steps 8] [--gen-batch 1024] [--eval-batch 256] [--train-houses 64]
         [--eval-houses 16] [--bank-episodes 256] [--policy auto|standing|PATH] [--dry-run]
         [-- generate_dataset config overrides, e.g. task.max_distance=2.5]
@@ -96,6 +96,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--world", default="paper", choices=("small", "paper"), help="world preset (camera)")
     ap.add_argument("--iterations", type=int, default=300, help="teacher-forced iterations")
     ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--lr", type=float, default=None, help="AdamW lr of every training step (default: OptimConfig's)")
     ap.add_argument("--dagger-schedule", default="dagger", choices=("dagger", "alternating", "two_stage"),
                     help="on-policy schedule of the dagger / combined rows (from the teacher-forced checkpoint)")
     ap.add_argument("--dagger-iterations", type=int, default=10)
@@ -127,6 +128,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
 def plan(args: argparse.Namespace) -> list[Step]:
     """The steps of the run, in order (generation, then per row: teacher forcing, DAgger, evaluation)."""
     w = args.work
+    lr = () if args.lr is None else ("--lr", repr(args.lr))
     steps: list[Step] = []
     for task in args.tasks:
         train_d, eval_d = os.path.join(w, f"{task}_train"), os.path.join(w, f"{task}_eval")
@@ -149,7 +151,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
                 steps.append(Step(f"{task}.{r}.train", (
                     "experiments.train_navigator", "--data", train_d, "--out", tf, "--preset", args.preset,
                     "--iterations", str(args.iterations), "--batch-size", str(args.batch_size),
-                    "--memory", spec.memory, "--no-progress"), keep=tf))
+                    "--memory", spec.memory, *lr, "--no-progress"), keep=tf))
             final = tf
             if spec.dagger:
                 final = os.path.join(w, f"{task}.{r}.dagger")
@@ -159,7 +161,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
                     "--iterations", str(args.dagger_iterations),
                     "--rollout-batch", str(args.dagger_rollout_batch), "--train-steps", str(args.dagger_train_steps),
                     "--buffer-capacity", str(args.dagger_buffer), "--batch-size", str(args.batch_size),
-                    "--no-progress"), clear=final, keep=final))
+                    *lr, "--no-progress"), clear=final, keep=final))
             ev = ["experiments.evaluate", "--checkpoint", final, "--data", eval_d, "--split", EVAL_SPLIT[task],
                   "--episodes", str(args.eval_episodes), "--batch", str(args.eval_batch), "--policy", args.policy,
                   "--out", os.path.join(args.out, "eval", f"{task}.{r}"), "--videos", "1", "--maps", "2",
@@ -181,6 +183,10 @@ def run_step(step: Step, out: str, log=print) -> dict:  # noqa: ANN001
     marker = os.path.join(out, "steps", f"{step.name}.json")
     if os.path.exists(marker):
         done = json.load(open(marker))
+        if done["argv"] != list(step.argv):
+            raise RuntimeError(f"step {step.name} was done with other flags ({marker}: "
+                               f"{' '.join(done['argv'])}); use another --out, or delete the marker and the "
+                               f"step's outputs to redo it")
         log(f"{step.name}: done ({done['seconds']:.0f} s), skipped")
         return done
     if step.clear and os.path.isdir(step.clear):

@@ -83,6 +83,9 @@ def test_step_runs_once_then_is_skipped_and_failures_leave_no_marker(tmp_path):
     assert os.path.getsize(os.path.join(out, "logs", "t.ok.log")) > 0
     again = A.run_step(ok, out, logs.append)
     assert again == done and "skipped" in logs[-1]
+    changed = A.Step("t.ok", ("platform", "--terse"))
+    with pytest.raises(RuntimeError, match="other flags"):
+        A.run_step(changed, out, logs.append)
     bad = A.Step("t.bad", ("vln_jax_no_such_module",))
     with pytest.raises(RuntimeError, match="t.bad failed"):
         A.run_step(bad, out, logs.append)

@@ -395,7 +395,8 @@ def test_vmapped_distance_field_matches_single(method):
 def test_robot_distance_inside_a_clearance_margin():
     """A robot whose cell is not free (inside an obstacle's clearance margin) gets the nearest way
     out: min over the finite cells within clearance + 2 cells of field + straight-line metres
-    (numpy over that window); on a free cell it is the field there; deep inside, inf."""
+    (numpy over that window); on a free cell it is the field there; deeper than that window,
+    the same minimum over the whole grid; off the grid, inf."""
     free = np.ones((G, G), bool)
     free[30:45, :50] = False  # a band 1.5 m thick, with a way round it at y >= 5 m
     grid = geo.Grid(jnp.asarray(free), jnp.zeros(2, jnp.float32))
@@ -418,5 +419,7 @@ def test_robot_distance_inside_a_clearance_margin():
         assert got == pytest.approx(brute(np.asarray(xy)), rel=1e-5), xy
     xy = np.array([1.23, 2.71])  # a free cell: the field there
     assert float(dist(jnp.asarray(xy, jnp.float32))) == pytest.approx(float(field[12, 27]))
-    assert float(dist(jnp.asarray([3.75, 2.0], jnp.float32))) == math.inf  # 0.75 m deep: no way out near
+    deep = np.array([3.75, 2.0])  # 0.75 m deep: no finite cell in the window, the whole grid's way out
+    whole = float(np.min(field[fin] + np.linalg.norm(centers[fin] - deep, axis=-1)))
+    assert math.isfinite(whole) and float(dist(jnp.asarray(deep, jnp.float32))) == pytest.approx(whole, rel=1e-5)
     assert float(dist(jnp.asarray([-1.0, 2.0], jnp.float32))) == math.inf  # off the grid

@@ -330,7 +330,10 @@ def robot_distance(field: jax.Array, origin: jax.Array, xy: jax.Array, cfg: Geod
     margin (cells that are not free, field ``inf``; a body brushing a wall or rounding a door
     frame gets there) is given the nearest way out: the minimum over the cells within
     ``clearance`` + 2 cells of ``field[c]`` + the straight-line metres from ``xy`` to c's centre.
-    ``inf`` when no finite cell is that near (or ``xy`` is off the grid)."""
+    When no finite cell is that near (a robot pushed deep into furniture, or standing in free
+    space cut off from the goal), the same minimum over every cell of the grid, so a closed-loop
+    episode always ends with a finite NE (a lower bound there: the straight line may cross
+    walls). ``inf`` only when ``xy`` is off the grid or the field has no finite cell."""
     own = geodesic_distance(field, origin, xy, cfg)
     r = math.ceil(cfg.clearance / cfg.cell_size - 1e-6) + 2  # window half-width, cells
     w = 2 * r + 1
@@ -341,7 +344,11 @@ def robot_distance(field: jax.Array, origin: jax.Array, xy: jax.Array, cfg: Geod
     cells = jnp.stack(jnp.meshgrid(ij[0] + offs, ij[1] + offs, indexing="ij"), -1)  # [w, w, 2]
     gap = jnp.linalg.norm(cell_to_world(cells, origin, cfg) - xy, axis=-1)  # [w, w] metres
     near = jnp.min(patch + gap)
-    return jnp.where(jnp.isfinite(own), own, jnp.where(in_grid(xy, origin, cfg), near, jnp.inf))
+    g = jnp.arange(cfg.grid_size, dtype=jnp.int32)
+    every = jnp.stack(jnp.meshgrid(g, g, indexing="ij"), -1)  # [G, G, 2]
+    far = jnp.min(field + jnp.linalg.norm(cell_to_world(every, origin, cfg) - xy, axis=-1))  # [] whole grid
+    out = jnp.where(jnp.isfinite(own), own, jnp.where(jnp.isfinite(near), near, far))
+    return jnp.where(in_grid(xy, origin, cfg), out, jnp.inf)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
