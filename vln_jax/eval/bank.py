@@ -9,7 +9,7 @@ built per checkpoint, here) and the expert's action at each.
 :func:`bank_from_dataset` re-renders the frames of a native dataset's episodes (the training
 data; only episodes in the checkpoint's training houses when those are known), preprocesses
 them with the checkpoint's vision config (its depth normalisation), runs
-:func:`navigator.visual_tokens` one episode at a time (one compile) and keeps ``capacity``
+:func:`navigator.episode_features` (visual tokens, one episode per jitted call, one compile) and keeps ``capacity``
 evenly spaced valid steps (:func:`memory.build_bank`). Episodes are encoded ``chunk`` at a
 time, so host memory holds only that many episodes' preprocessed frames.
 """
@@ -19,8 +19,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from vln_jax.model import memory, navigator
@@ -78,18 +76,15 @@ def bank_from_dataset(params: Any, ncfg: NavigatorConfig, tok: Tokenizer, data_d
         raise BankError(f"--bank {data_dir}: {e}") from None
     eps, notes = bank_episodes(ds, train_seeds, episodes, eval_seeds)
     t_max = max(shard_data.fed_rows(e) for e in eps)
-    p = navigator.compute_params(params, ncfg)
-    feats_fn = jax.jit(navigator.visual_tokens, static_argnums=3)
     feats, acts, valid = [], [], []
     for i in range(0, len(eps), chunk):
         sub = dataclasses.replace(ds, episodes=eps[i:i + chunk])
         arr = shard_data.encode_native(sub, tok, ncfg.vision, ncfg.language.max_len, ncfg.num_actions,
                                        t_max, render_batch=render_batch)
-        for r, d in zip(arr.rgb, arr.depth):  # [T, h, w, 3], [T, h, w, 1]
-            feats.append(np.asarray(jax.device_get(feats_fn(p, jnp.asarray(r), jnp.asarray(d), ncfg))))
+        feats.append(navigator.episode_features(params, arr.rgb, arr.depth, ncfg))  # [chunk, T, H]
         acts.append(arr.actions)
         valid.append(arr.valid)
-    f = np.stack(feats)  # [E, T, H]
+    f = np.concatenate(feats)  # [E, T, H]
     a, v = np.concatenate(acts), np.concatenate(valid)  # [E, T]
     bank = memory.build_bank(f, a, v, capacity, ncfg.num_actions)
     info = {"data": data_dir, "episodes": len(eps), "steps": int(v.sum()), "capacity": int(capacity),

@@ -331,7 +331,14 @@ def bank_from_episodes(params: Params, rgb: typing.Any, depth: typing.Any, actio
     (preprocessed as for :func:`apply`), expert actions [E, T] int, valid [E, T] bool -> a
     :class:`memory.Bank` of the valid steps' visual tokens (:func:`visual_tokens`,
     deterministic) and actions. One jitted call per episode (one compile per T)."""
+    f = episode_features(params, rgb, depth, cfg)
+    return memory.build_bank(f, np.asarray(actions), valid, capacity, cfg.num_actions)
+
+
+def episode_features(params: Params, rgb: typing.Any, depth: typing.Any, cfg: NavigatorConfig) -> np.ndarray:
+    """[E, T, H] float32 host array: :func:`visual_tokens` (deterministic) of every step of
+    rgb [E, T, h, w, 3] / depth [E, T, dh, dw, 1], one jitted call per episode."""
     p = compute_params(params, cfg)
     feats = jax.jit(visual_tokens, static_argnums=3)
-    f = [jax.device_get(feats(p, jnp.asarray(r), jnp.asarray(d), cfg)) for r, d in zip(rgb, depth)]
-    return memory.build_bank(np.stack(f), np.asarray(actions), valid, capacity, cfg.num_actions)
+    return np.stack([np.asarray(jax.device_get(feats(p, jnp.asarray(r), jnp.asarray(d), cfg)))
+                     for r, d in zip(rgb, depth)])
