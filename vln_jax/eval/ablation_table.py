@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from vln_jax.eval.report import markdown_table
+
 ROW_ORDER = ("baseline", "dagger", "short_long", "topological", "combined")
 ROW_LABEL = {
     "baseline": "baseline (teacher forcing, single state)",
@@ -97,11 +99,6 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def _md(header: list[str], body: list[list[Any]]) -> list[str]:
-    return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-            + ["| " + " | ".join(_fmt(v) for v in r) + " |" for r in body])
-
-
 def task_tables(entries: dict[tuple[str, str], dict[str, Any]], task: str) -> list[str]:
     rows = [entries[(task, r)] for r in ROW_ORDER if (task, r) in entries]
     if not rows:
@@ -123,7 +120,7 @@ def task_tables(entries: dict[tuple[str, str], dict[str, Any]], task: str) -> li
         d_sr = None if base_sr is None else 100.0 * (o[sr_key] - base_sr)
         body.append([ROW_LABEL[e["row"]], e["episodes"], *[o.get(k) for _, k in metrics], d_sr,
                      *[e["cost"][k] for _, k in COST]])
-    lines += _md(header, body)
+    lines += markdown_table(header, body, _fmt)
     if lh:
         lines += ["", f"{task} by task length and camera mount:", ""]
         hb = ["variant", "group", "tasks", *[c for c, _ in LH_METRICS]]
@@ -134,7 +131,7 @@ def task_tables(entries: dict[tuple[str, str], dict[str, Any]], task: str) -> li
                 bb.append([e["row"], f"{k} subtasks", v.get("tasks"), *[v.get(m) for _, m in LH_METRICS]])
             for k, v in s["by_mount"].items():
                 bb.append([e["row"], f"mount={k}", v.get("tasks"), *[v.get(m) for _, m in LH_METRICS]])
-        lines += _md(hb, bb)
+        lines += markdown_table(hb, bb, _fmt)
     devices = sorted({str(e["device"]) for e in rows})
     lines += ["", f"Device: {', '.join(devices)}. Run folders: "
               f"{', '.join(sorted({os.path.basename(os.path.normpath(e['folder'])) for e in rows}))}.", ""]

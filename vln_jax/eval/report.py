@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -124,9 +124,11 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]],
+                   fmt: Callable[[Any], str] = _fmt) -> list[str]:
+    """The lines of a Markdown table, each cell written by ``fmt`` (floats to 3 decimals)."""
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(_fmt(v) for v in r) + " |" for r in rows]
+    lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
     return lines
 
 
@@ -160,7 +162,7 @@ def write_markdown(path: str, results: dict[str, Any]) -> str:
                  else ("n/a (baseline agent)" if h["train_known"] is None
                        else f"known ({h['train_count']}), overlap with evaluation houses: {len(h['overlap'])}")),
               f"- locomotion policy: `{results['policy']}`", ""]
-    lines += _table(header, body)
+    lines += markdown_table(header, body)
     lines += ["", "SR/OSR/SPL/progress/fell are fractions of episodes; NE and path in metres. The expert row is "
               "the dataset's recorded expert on the same episodes (datasets keep successful expert episodes "
               "unless generated with keep_failures)."]
