@@ -52,22 +52,44 @@ if _profile:
     from jax import monitoring
 
     _jax_s: collections.Counter = collections.Counter()
+    _keys: dict = {"miss": [], "hit": []}
     _compiles: list = []  # [fun_name, seconds] of each backend compile >= 1 s (cache misses)
 
     def _on_duration(event, s, fun_name=None, **_):  # noqa: ANN001, ANN202
         _jax_s.update({event: s})
         if event == "/jax/core/compile/backend_compile_duration" and s >= 1.0:
             _compiles.append([str(fun_name), round(s, 1)])
+            if _keys["miss"] and len(_keys["miss"][-1]) == 2:
+                _keys["miss"][-1].append(round(s, 1))  # the compile of the last miss
 
     monitoring.register_event_duration_secs_listener(_on_duration)
+
+    # the persistent-cache key of every miss / hit ([module name, last 16 hex digits(, compile
+    # seconds if >= 1)]): one key missed in two files is one program compiled twice (e.g. by the
+    # two xdist workers at the same time); one name with several keys, the configurations differ
+    from jax._src import compiler as _compiler  # private: log_persistent_cache_{miss,hit}
+
+    def _key_logger(kind, original):  # noqa: ANN001, ANN202
+        def log(module_name, cache_key, *a, **k):  # noqa: ANN001, ANN202
+            _keys[kind].append([str(module_name), str(cache_key)[-16:]])
+            return original(module_name, cache_key, *a, **k)
+        return log
+
+    for _kind in ("miss", "hit"):  # private API: without it the rows just lack the keys
+        _name = f"log_persistent_cache_{_kind}"
+        if callable(getattr(_compiler, _name, None)):
+            setattr(_compiler, _name, _key_logger(_kind, getattr(_compiler, _name)))
     monitoring.register_event_listener(
         lambda event, **_: _jax_s.update({"hits": 1}) if event == "/jax/compilation_cache/cache_hits" else None)
 
     def _phase(item, when):  # noqa: ANN001, ANN202
         before, t0, n0 = dict(_jax_s), time.time(), len(_compiles)
+        m0, h0 = len(_keys["miss"]), len(_keys["hit"])
         yield
-        row = {"test": item.nodeid, "phase": when, "wall_s": round(time.time() - t0, 2),
-               "cache_hits": _jax_s["hits"] - before.get("hits", 0), "compiles": _compiles[n0:]}
+        row = {"test": item.nodeid, "phase": when, "worker": os.environ.get("PYTEST_XDIST_WORKER"),
+               "start": round(t0, 1), "wall_s": round(time.time() - t0, 2),
+               "cache_hits": _jax_s["hits"] - before.get("hits", 0), "compiles": _compiles[n0:],
+               "miss_keys": [m for m in _keys["miss"][m0:] if len(m) == 3], "hit_keys": _keys["hit"][h0:]}
         for key, name in (("compile_s", "backend_compile"), ("trace_s", "jaxpr_trace"),
                           ("lower_s", "jaxpr_to_mlir_module")):
             row[key] = round(_jax_s[f"/jax/core/compile/{name}_duration"]

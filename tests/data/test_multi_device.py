@@ -59,8 +59,10 @@ print("RESULT " + json.dumps(res))
 def config():  # noqa: ANN201
     """The shared tiny R2R dataset's config (tests/helpers.py) with 10 episodes: its rollout
     program is the one the shared dataset compiled, so the one-device run in the test process
-    takes it from the compilation cache (a forced-device subprocess cannot: the key includes the
-    device count)."""
+    can take it from the compilation cache (the two-device run is a different, sharded program).
+    It does not always hit: the lowered module of the same rollout differs by what the process
+    traced before (JAX dedupes the inner jitted calls such as ``jnp.where`` within a module by
+    its trace cache), so a worker that ran other tests first may compile it again (NOTES.md)."""
     import dataclasses
 
     from tests import helpers

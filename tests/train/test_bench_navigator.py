@@ -26,13 +26,18 @@ def test_torch_baseline_has_the_jax_sizes():
         assert counts["total"] == count_params(p), name
 
 
+# 2 episodes of 2 steps, small preset, tf32: the one-device train step of tests/test_scaling_bench.py's
+# loss curve (global batch 2, --steps 2), so the JAX row's compile comes from the compilation cache
+BATCH, STEPS = 2, 2
+
+
 def test_benchmark_smoke_small_cpu(tmp_path, monkeypatch):
     """The GPU command's code path (one subprocess per row) at tiny sizes; torch.compile is
     left out here (minutes of C++ compiles on CPU)."""
     from bench import navigator as bench_nav
 
     monkeypatch.setenv("OMP_NUM_THREADS", "1")  # 2 shared cores: oversubscribed OpenMP crawls
-    payload = bench_nav.main(["--preset", "small", "--batches", "2", "--steps", "4",
+    payload = bench_nav.main(["--preset", "small", "--batches", str(BATCH), "--steps", str(STEPS),
                               "--reps", "1", "--warmup", "1", "--impls", "jax,torch_eager",
                               "--budget-s", "600", "--out", str(tmp_path)])
     files = os.listdir(tmp_path)
@@ -42,14 +47,14 @@ def test_benchmark_smoke_small_cpu(tmp_path, monkeypatch):
         assert key in doc, key
     rows = {r["impl"]: r for r in doc["rows"]}
     assert set(rows) == {"jax", "torch_eager"} and all(r["status"] == "ok" for r in rows.values())
-    fl = navigator_flops(navigator.preset("small"), 4)["train"] * 2
+    fl = navigator_flops(navigator.preset("small"), STEPS)["train"] * BATCH
     for r in rows.values():
         assert r["model_flops_per_iter"] == fl
-        np.testing.assert_allclose(r["samples_per_s"], 2 * 4 * r["iter_per_s"], rtol=1e-9)
+        np.testing.assert_allclose(r["samples_per_s"], BATCH * STEPS * r["iter_per_s"], rtol=1e-9)
         np.testing.assert_allclose(r["tflops"], fl * r["iter_per_s"] / 1e12, rtol=1e-9)
         assert np.isfinite(r["loss"]) and 0.5 < r["loss"] < 2.0  # ~ln 3 at init
     assert rows["jax"]["xla_cost_flops"] > 0
-    assert doc["speedups"][0]["batch"] == 2 and "jax_over_torch_eager" in doc["speedups"][0]
+    assert doc["speedups"][0]["batch"] == BATCH and "jax_over_torch_eager" in doc["speedups"][0]
     assert payload["rows"] == doc["rows"]
 
 

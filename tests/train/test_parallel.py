@@ -1,5 +1,7 @@
-"""Data parallelism: one train step on 4 forced CPU devices == the single-device step; the
-multi-host environment is parsed strictly."""
+"""Data parallelism: one train step on 4 forced CPU devices == the single-device step (a
+navigator with every module of the small preset at reduced widths and depths, as in
+tests/train/test_dagger.py: the sharding does not depend on the sizes, XLA:CPU's compile time
+of the two steps does); the multi-host environment is parsed strictly."""
 
 import json
 import os
@@ -14,17 +16,25 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 # Run in a fresh interpreter: the device count is fixed when XLA starts.
 SCRIPT = r"""
+import dataclasses
 import json
 import jax
 import numpy as np
 
 from vln_jax.model import navigator
+from vln_jax.model.config import replace as lang_replace
 from vln_jax.train import optim, parallel
 from vln_jax.train.config import OptimConfig
 from vln_jax.train.loop import train_step
 
 assert jax.device_count() == 4, jax.devices()
-cfg = navigator.preset("small")
+# the small preset made tinier (as in tests/train/test_dagger.py): every module (ResNet, depth
+# CNN, BERT, LXRT, action head) is in the step, at widths where XLA:CPU compiles it fast
+base = navigator.preset("small")
+vision = base.vision.replace(image_height=32, image_width=32, resnet_stem_width=8, resnet_depths=(1, 1),
+                             resnet_widths=(8, 16), depth_height=32, depth_width=32, depth_channels=(8, 8),
+                             depth_out=16)
+cfg = dataclasses.replace(base, lxrt_layers=1, vision=vision, language=lang_replace(base.language, num_layers=1))
 ocfg = OptimConfig(lr=1e-3)
 B, T = 4, 3
 vc, L = cfg.vision, cfg.language.max_len
@@ -96,7 +106,8 @@ def test_four_devices_equal_one_device():
     # and in units of one step: AdamW's first step is lr * g / (|g| + eps), so an entry whose
     # gradient is near eps (1e-8) turns the ~1e-10 gradient difference into ~lr / 200; entries
     # with float-noise gradients (attention key biases have a mathematically zero gradient)
-    # move by ~lr * |g| / eps. Bound: 2% of one step (lr = 1e-3); measured ~0.5% on CPU.
+    # move by ~lr * |g| / eps. Bound: 2% of one step (lr = 1e-3); measured ~0.5% on CPU with
+    # the small preset, ~0.3% with this model.
     assert r["param_delta"] > 0.5e-3, "the step did not move the params"
     assert r["param_diff"] <= 2e-2 * 1e-3, r
 
