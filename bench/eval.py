@@ -105,14 +105,15 @@ def run_batch(args, cfg, pool, policy, ncfg, params, batch: int, partial=None) -
 
     ep = E.gather(tb, idx)
     states = jax.jit(jax.vmap(lambda e: nav.reset(env, e.scene, e.fields, e.n_subtasks, e.start)))(ep)
-    carry = jax.jit(jax.vmap(lambda e: agent.init(params, e)))(ep)
+    # the navigator's params are arguments (as in the whole rollout), not constants folded into the program
+    carry = jax.jit(jax.vmap(agent.init, in_axes=(None, 0)))(params, ep)
     keys = jax.random.split(key, batch)
-    model = jax.jit(jax.vmap(lambda c, s, k: agent.act(params, c, s, k)[1]))
+    model = jax.jit(jax.vmap(lambda p, c, s, k: agent.act(p, c, s, k)[1], in_axes=(None, 0, 0, 0)))
     phys = jax.jit(jax.vmap(lambda s: _strip(nav.step(env, s, jnp.int32(FORWARD))).data.qpos))
     rend = jax.jit(jax.vmap(lambda s: nav.observe(env, s.data, s.scene, s.cam_offset)))
-    lang = jax.jit(jax.vmap(lambda e: agent.init(params, e)[0]))
-    for name, fn in (("model", lambda: model(carry, states, keys)), ("physics", lambda: phys(states)),
-                     ("render", lambda: rend(states)), ("language", lambda: lang(ep))):
+    lang = jax.jit(jax.vmap(lambda p, e: agent.init(p, e)[0], in_axes=(None, 0)))
+    for name, fn in (("model", lambda: model(params, carry, states, keys)), ("physics", lambda: phys(states)),
+                     ("render", lambda: rend(states)), ("language", lambda: lang(params, ep))):
         tt = time_fn(fn, reps=args.reps, label=f"B={batch} {name}")
         row[f"{name}_s"] = tt["min_s"]
         row[f"{name}_compile_s"] = tt["first_call_s"] - tt["min_s"]

@@ -78,3 +78,30 @@ def test_batches_pad_the_last_batch():
     assert [real for _, real in b] == [2, 2, 1]
     assert [i.tolist() for i, _ in b] == [[0, 1], [2, 3], [4, 4]]
     assert [i.tolist() for i, _ in E.batches(2, 4)] == [[0, 1, 1, 1]]
+
+
+def test_render_poses_pads_to_a_length_bucket_and_equals_one_by_one():
+    """Video frames: 3 and 5 poses both run the 8-pose program (one compile), padding is cut
+    off, and each frame equals ``render.render`` at that pose's camera (to float32 rounding: a
+    separate program, fused differently; RGB within 1 of 255)."""
+    import jax.numpy as jnp
+
+    from tests.world.test_render import make_house
+    from vln_jax.config import CameraConfig
+    from vln_jax.world import camera, render
+
+    cam = CameraConfig(width=16, height=12, fov_deg=90.0, max_depth=10.0, mount="head")
+    house = make_house()
+    R._RENDER.pop(cam, None)
+    pos = np.array([[1.0 + 0.4 * i, 1.5 + 0.2 * i, 0.3] for i in range(5)], np.float32)  # [5, 3]
+    yaw = np.linspace(0.0, 2.0, 5)
+    quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], 1).astype(np.float32)  # [5, 4]
+    for t in (3, 5):
+        rgb, depth = R.render_poses(house, pos[:t], quat[:t], cam)
+        assert rgb.shape == (t, 12, 16, 3) and rgb.dtype == np.uint8 and depth.shape == (t, 12, 16)
+        for i in range(t):
+            cp, cq = camera.camera_pose(jnp.asarray(pos[i]), jnp.asarray(quat[i]), cam.mount)
+            fr = render.render(house, cp, cq, cam)
+            np.testing.assert_allclose(rgb[i].astype(np.int16), np.asarray(fr.rgb).astype(np.int16), atol=1)
+            np.testing.assert_allclose(depth[i], np.asarray(fr.depth), rtol=1e-5, atol=1e-6)
+    assert R._RENDER[cam]._cache_size() == 1  # 3 and 5 poses: one program

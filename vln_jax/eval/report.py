@@ -227,8 +227,15 @@ def render_poses(scene, pos: np.ndarray, quat: np.ndarray, cam) -> tuple[np.ndar
             return fr.rgb, fr.depth
 
         _RENDER[cam] = sim_jit(jax.vmap(one, in_axes=(None, 0, 0)))
-    rgb, depth = _RENDER[cam](scene, np.asarray(pos, np.float32), np.asarray(quat, np.float32))
-    return np.asarray(rgb), np.asarray(depth)
+    # poses padded (last one repeated) to a power of two >= 8: one compile per length bucket,
+    # not one per episode length
+    pos, quat = np.asarray(pos, np.float32), np.asarray(quat, np.float32)  # [T, 3], [T, 4]
+    t = len(pos)
+    pad = max(8, 1 << max(t - 1, 0).bit_length()) - t
+    pos_p = np.concatenate([pos, np.repeat(pos[-1:], pad, 0)])  # [T + pad, 3]
+    quat_p = np.concatenate([quat, np.repeat(quat[-1:], pad, 0)])  # [T + pad, 4]
+    rgb, depth = _RENDER[cam](scene, pos_p, quat_p)
+    return np.asarray(rgb)[:t], np.asarray(depth)[:t]
 
 
 def save_episode_video(path: str, house, scene, cam, pos0: np.ndarray, quat0: np.ndarray,  # noqa: ANN001
