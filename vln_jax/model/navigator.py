@@ -339,6 +339,9 @@ def episode_features(params: Params, rgb: typing.Any, depth: typing.Any, cfg: Na
     """[E, T, H] float32 host array: :func:`visual_tokens` (deterministic) of every step of
     rgb [E, T, h, w, 3] / depth [E, T, dh, dw, 1], one jitted call per episode."""
     p = compute_params(params, cfg)
-    feats = jax.jit(visual_tokens, static_argnums=3)
-    return np.stack([np.asarray(jax.device_get(feats(p, jnp.asarray(r), jnp.asarray(d), cfg)))
+    return np.stack([np.asarray(jax.device_get(_visual_tokens_jit(p, jnp.asarray(r), jnp.asarray(d), cfg)))
                      for r, d in zip(rgb, depth)])
+
+
+# one jitted wrapper for every call of episode_features (eval.bank calls it once per chunk)
+_visual_tokens_jit = jax.jit(visual_tokens, static_argnums=3)
