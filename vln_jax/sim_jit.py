@@ -7,7 +7,8 @@ slower with the legacy ones. So the simulation programs ask for the legacy emitt
 per-program compile options, on CPU only; on GPU ``sim_jit`` is plain ``jax.jit``.
 
 The backend is looked up at the first call, not at import (importing vln_jax must not start
-JAX's backends). ``VLN_SIM_JIT_LEGACY_EMITTERS=0`` turns the option off (for A/B timing).
+JAX's backends). ``VLN_SIM_JIT_LEGACY_EMITTERS=0`` turns the option off (for A/B timing);
+``VLN_SIM_JIT_OPT_LEVEL=N`` adds ``xla_backend_optimization_level=N`` (CPU only, for A/B timing).
 """
 
 from __future__ import annotations
@@ -27,7 +28,11 @@ def compiler_options() -> dict[str, Any] | None:
     """The compile options of a simulation program on the current default backend."""
     if os.environ.get("VLN_SIM_JIT_LEGACY_EMITTERS", "1") == "0" or jax.default_backend() != "cpu":
         return None
-    return dict(CPU_COMPILER_OPTIONS)
+    options = dict(CPU_COMPILER_OPTIONS)
+    level = os.environ.get("VLN_SIM_JIT_OPT_LEVEL")
+    if level is not None:
+        options["xla_backend_optimization_level"] = int(level)
+    return options
 
 
 def _under_trace(args: tuple, kwargs: dict) -> bool:
