@@ -39,6 +39,16 @@ def pytest_collection_modifyitems(config, items):  # noqa: ANN001, ANN201
     items.sort(key=lambda item: -seconds.get(item.nodeid.split("::")[0], 0.0))  # stable
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _fresh_jax_trace_caches():
+    """Every test file starts from empty JAX trace caches, so its programs lower as they do in a
+    fresh process whatever the xdist worker ran before, and a program two files share hits the
+    persistent compilation cache (see ``tests.helpers.generate_fresh`` for why the lowering
+    depends on the process's history)."""
+    jax.clear_caches()
+    yield
+
+
 # VLN_TEST_PROFILE=<file.jsonl>: one line per test phase with its wall time and the seconds JAX
 # spent tracing and compiling in it (to find what makes the suite slow; tools/suite_profile.py
 # sums them per file).

@@ -73,6 +73,21 @@ def two_episodes(g: GoalHouse, starts: np.ndarray, ids: np.ndarray):  # noqa: AN
         lang_mask=jnp.asarray(ids > 0))
 
 
+def generate_fresh(cfg, out: str, policy: PolicyParams, **kwargs):  # noqa: ANN001, ANN201
+    """``generate.generate`` quietly, after ``jax.clear_caches()``.
+
+    JAX's trace caches make a program's lowering depend on what the process traced before: a
+    nested jit (``jnp.where``'s ``_where``) traced earlier comes back as the same jaxpr and is
+    emitted once, or is re-traced and emitted as a second function. The module text, hence the
+    persistent-cache key, then differs between xdist workers for the same config (measured: the
+    generator rollout of ``r2r_dataset_config`` compiled twice per suite, ~30 s each; with the
+    caches cleared first its StableHLO equals a fresh process's line for line)."""
+    from vln_jax.data import generate as G
+
+    jax.clear_caches()
+    return G.generate(cfg, out, policy, progress=False, log=lambda *_: None, **kwargs)
+
+
 def shared_dataset(tmp_path_factory, name: str, cfg, policy: PolicyParams) -> str:  # noqa: ANN001
     """The dataset ``cfg`` generated once per test session and shared by every xdist worker
     (generation is deterministic per config): the first caller generates it under a file lock
@@ -80,7 +95,6 @@ def shared_dataset(tmp_path_factory, name: str, cfg, policy: PolicyParams) -> st
     import fcntl
     import os
 
-    from vln_jax.data import generate as G
 
     base = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):
@@ -89,7 +103,7 @@ def shared_dataset(tmp_path_factory, name: str, cfg, policy: PolicyParams) -> st
     with open(os.path.join(base, f"shared_{name}.lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not os.path.exists(done):
-            G.generate(cfg, out, policy, progress=False, log=lambda *_: None)
+            generate_fresh(cfg, out, policy)
             open(done, "w").close()
     return out
 

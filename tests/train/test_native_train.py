@@ -62,7 +62,7 @@ def _frames(eps):
 @pytest.fixture(scope="module")
 def native(tmp_path_factory):
     root = str(tmp_path_factory.mktemp("native"))
-    m = G.generate(DCFG, root, G.standing_policy(), progress=False, log=lambda *_: None)
+    m = helpers.generate_fresh(DCFG, root, G.standing_policy())  # shares the shared r2r dataset's program
     eps, errors = S.load_dataset(root, images=False)
     assert not errors and len(eps) == 6 and len({int(e.fields["house_seed"]) for e in eps}) == 2
     rng = np.random.default_rng(0)
