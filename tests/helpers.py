@@ -95,7 +95,6 @@ def shared_dataset(tmp_path_factory, name: str, cfg, policy: PolicyParams) -> st
     import fcntl
     import os
 
-
     base = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):
         base = base.parent  # <basetemp>/popen-gwN -> <basetemp>, common to the workers

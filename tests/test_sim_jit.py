@@ -5,6 +5,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from vln_jax import sim_jit as S
 
@@ -16,13 +17,21 @@ def _double(x):  # [N] -> [N]
 def test_options_on_cpu_and_switch(monkeypatch):
     assert jax.default_backend() == "cpu"
     monkeypatch.delenv("VLN_SIM_JIT_LEGACY_EMITTERS", raising=False)  # the default is on
+    monkeypatch.delenv("VLN_SIM_JIT_OPT_LEVEL", raising=False)
     assert S.compiler_options() == {"xla_cpu_use_fusion_emitters": False}
+    monkeypatch.setenv("VLN_SIM_JIT_OPT_LEVEL", "0")  # A/B timing only (NOTES.md, session 17)
+    assert S.compiler_options() == {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 0}
+    monkeypatch.setenv("VLN_SIM_JIT_OPT_LEVEL", "fast")
+    with pytest.raises(ValueError, match="VLN_SIM_JIT_OPT_LEVEL='fast'.*0-3"):
+        S.compiler_options()
+    monkeypatch.delenv("VLN_SIM_JIT_OPT_LEVEL")
     monkeypatch.setenv("VLN_SIM_JIT_LEGACY_EMITTERS", "0")
     assert S.compiler_options() is None
 
 
 def test_jit_gets_options_at_first_call_not_at_creation(monkeypatch):
     monkeypatch.delenv("VLN_SIM_JIT_LEGACY_EMITTERS", raising=False)
+    monkeypatch.delenv("VLN_SIM_JIT_OPT_LEVEL", raising=False)
     seen = []
     real = jax.jit
 

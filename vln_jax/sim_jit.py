@@ -31,6 +31,8 @@ def compiler_options() -> dict[str, Any] | None:
     options = dict(CPU_COMPILER_OPTIONS)
     level = os.environ.get("VLN_SIM_JIT_OPT_LEVEL")
     if level is not None:
+        if level.strip() not in ("0", "1", "2", "3"):
+            raise ValueError(f"VLN_SIM_JIT_OPT_LEVEL={level!r}: expected an XLA optimisation level 0-3")
         options["xla_backend_optimization_level"] = int(level)
     return options
 
