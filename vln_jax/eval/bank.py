@@ -10,8 +10,8 @@ built per checkpoint, here) and the expert's action at each.
 data; only episodes in the checkpoint's training houses when those are known), preprocesses
 them with the checkpoint's vision config (its depth normalisation), runs
 :func:`navigator.episode_features` (visual tokens, one episode per jitted call, one compile)
-and keeps ``capacity`` evenly spaced valid steps (:func:`memory.build_bank`). Episodes are encoded ``chunk`` at a
-time, so host memory holds only that many episodes' preprocessed frames.
+and keeps ``capacity`` evenly spaced valid steps (:func:`memory.build_bank`). Episodes are
+encoded ``chunk`` at a time, so host memory holds only that many episodes' preprocessed frames.
 """
 
 from __future__ import annotations
