@@ -126,7 +126,8 @@ def run_batch(args, rest, batch: int, pool, policy) -> dict:  # noqa: ANN001
         atts0, arr0 = gen.chunk_inputs(0)
         t0 = time.perf_counter()
         dev_arr = jax.tree.map(jnp.asarray, arr0)
-        compiled = gen._rollout.lower(gen.policy, gen.tables, dev_arr, jnp.int32(0)).compile()
+        compiled = gen._rollout.lower(gen.policy, gen.tables, dev_arr, jnp.int32(0),
+                                        G.need_arg(cfg, None)).compile()
         compile_s = time.perf_counter() - t0
         print(f"  B={batch}: rollout compiled in {compile_s:.1f} s; running {cfg.attempts_per_chunk} attempts x "
               f"{args.chunks} chunk(s)", flush=True)

@@ -73,20 +73,45 @@ def episode_tables(pool, cfg, batch: int, max_len: int):  # noqa: ANN001, ANN201
                     jnp.asarray(arr.start), jnp.asarray(ids), jnp.asarray(mask))
 
 
-def run_batch(args, cfg, pool, policy, ncfg, params, batch: int, partial=None) -> dict:  # noqa: ANN001
-    """One row; ``partial(row)`` is called with the whole-rollout numbers before the parts are
-    compiled (a run cut by a time limit then still has them)."""
+_PARTS: dict[tuple, dict] = {}
+
+
+def part_fns(cfg, policy, policy_sha: str, ncfg) -> dict:  # noqa: ANN001
+    """The env, the agent and the jitted parts (reset, init, model, physics, render, language),
+    built once per (physics, nav, policy, navigator) config: a second run in the same process (a
+    --skip-whole call after a whole one, or another batch) reuses their traces."""
     from vln_jax.data.generate import _strip
     from vln_jax.eval import closed_loop as cl
-    from vln_jax.eval import episodes as E
-    from vln_jax.eval.run import slim_rollout
     from vln_jax.nav import env as nav
     from vln_jax.nav.expert import FORWARD
     from vln_jax.world import physics
 
-    world = physics.make_world(cfg.physics)
-    env = nav.NavEnv(world, policy, cfg.nav)
-    agent = cl.navigator_agent(ncfg, long_horizon=False)
+    key = (cfg.physics, cfg.nav, policy_sha, ncfg)
+    if key not in _PARTS:
+        env = nav.NavEnv(physics.make_world(cfg.physics), policy, cfg.nav)
+        agent = cl.navigator_agent(ncfg, long_horizon=False)
+        _PARTS[key] = {
+            "env": env, "agent": agent,
+            "reset": jax.jit(jax.vmap(lambda e: nav.reset(env, e.scene, e.fields, e.n_subtasks, e.start))),
+            # the navigator's params are arguments (as in the whole rollout), not constants folded in
+            "init": jax.jit(jax.vmap(agent.init, in_axes=(None, 0))),
+            "model": jax.jit(jax.vmap(lambda p, c, s, k: agent.act(p, c, s, k)[1], in_axes=(None, 0, 0, 0))),
+            "physics": jax.jit(jax.vmap(lambda s: _strip(nav.step(env, s, jnp.int32(FORWARD))).data.qpos)),
+            "render": jax.jit(jax.vmap(lambda s: nav.observe(env, s.data, s.scene, s.cam_offset))),
+            "language": jax.jit(jax.vmap(lambda p, e: agent.init(p, e)[0], in_axes=(None, 0))),
+        }
+    return _PARTS[key]
+
+
+def run_batch(args, cfg, pool, policy, ncfg, params, batch: int, partial=None, policy_sha: str = "") -> dict:  # noqa: ANN001
+    """One row; ``partial(row)`` is called with the whole-rollout numbers before the parts are
+    compiled (a run cut by a time limit then still has them)."""
+    from vln_jax.eval import closed_loop as cl
+    from vln_jax.eval import episodes as E
+    from vln_jax.eval.run import slim_rollout
+
+    fns = part_fns(cfg, policy, policy_sha or str(id(policy)), ncfg)
+    env, agent = fns["env"], fns["agent"]
     tb = episode_tables(pool, cfg, batch, ncfg.language.max_len)
     idx = jnp.arange(batch, dtype=jnp.int32)
     key = jax.random.key(0)
@@ -104,14 +129,10 @@ def run_batch(args, cfg, pool, policy, ncfg, params, batch: int, partial=None) -
                      "episodes_per_s_without_language": batch / (row["s_per_decision"] * budget)})
 
     ep = E.gather(tb, idx)
-    states = jax.jit(jax.vmap(lambda e: nav.reset(env, e.scene, e.fields, e.n_subtasks, e.start)))(ep)
-    # the navigator's params are arguments (as in the whole rollout), not constants folded into the program
-    carry = jax.jit(jax.vmap(agent.init, in_axes=(None, 0)))(params, ep)
+    states = fns["reset"](ep)
+    carry = fns["init"](params, ep)
     keys = jax.random.split(key, batch)
-    model = jax.jit(jax.vmap(lambda p, c, s, k: agent.act(p, c, s, k)[1], in_axes=(None, 0, 0, 0)))
-    phys = jax.jit(jax.vmap(lambda s: _strip(nav.step(env, s, jnp.int32(FORWARD))).data.qpos))
-    rend = jax.jit(jax.vmap(lambda s: nav.observe(env, s.data, s.scene, s.cam_offset)))
-    lang = jax.jit(jax.vmap(lambda p, e: agent.init(p, e)[0], in_axes=(None, 0)))
+    model, phys, rend, lang = fns["model"], fns["physics"], fns["render"], fns["language"]
     for name, fn in (("model", lambda: model(params, carry, states, keys)), ("physics", lambda: phys(states)),
                      ("render", lambda: rend(states)), ("language", lambda: lang(params, ep))):
         tt = time_fn(fn, reps=args.reps, label=f"B={batch} {name}")
@@ -186,7 +207,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     for b in batches:
         try:
-            rows.append(run_batch(args, cfg, pool, policy, ncfg, params, b, partial=lambda r: save([*rows, r])))
+            rows.append(run_batch(args, cfg, pool, policy, ncfg, params, b, partial=lambda r: save([*rows, r]),
+                                  policy_sha=sha))
         except Exception as e:  # noqa: BLE001  (an OOM at one batch must not lose the other rows)
             rows.append({"batch": b, "res": args.res, "status": "error", "error": repr(e)[:2000]})
         print_table(rows, cols, "closed-loop evaluation (navigator in the loop)")

@@ -90,6 +90,26 @@ def test_generates_the_requested_episodes(full):
         assert e.fields["token_mask"][0].sum() > 5
 
 
+def test_last_chunk_runs_only_the_attempts_it_needs(full, pool, tmp_path):
+    """The second chunk keeps 2 of its 4 attempts: it hands out no attempt after the 2 it needs
+    have succeeded, and those 2 episodes equal the ones the whole chunk's run keeps."""
+    from vln_jax.model.tokenizer import Tokenizer
+
+    out, m = full
+    assert [s.attempts for s in m.shards] == [4, 2] and m.attempts == 6
+    gen = G.Generator(CFG, POLICY, pool, tokenizer=Tokenizer.from_vocab(os.path.join(out, S.VOCAB)),
+                      live_progress=False)  # the shared dataset's rollout program (a cache hit)
+    atts, arr = gen.chunk_inputs(1)
+    whole, part = gen.launch(arr), gen.launch(arr, need=2)
+    assert int(whole.handed) == 4 and int(part.handed) == 2
+    eps_whole, st_whole = gen.finish(atts, whole, 4, 2)
+    eps_part, st_part = gen.finish(atts, part, 4, 2)
+    assert (st_whole["attempts"], st_part["attempts"]) == (4, 2) and st_part["kept"] == 2
+    d_part, _ = S.write_shard(str(tmp_path / "part.npz"), eps_part)
+    d_whole, _ = S.write_shard(str(tmp_path / "whole.npz"), eps_whole)
+    assert d_part == d_whole == m.shards[1].sha256
+
+
 def test_deterministic_per_seed(full, pool, tmp_path):
     out, m = full
     G.generate(CFG, str(tmp_path / "again"), POLICY, progress=False, pool=pool, log=quiet)

@@ -90,8 +90,9 @@ def test_two_devices_valid_shards_deterministic_resumable(two):
     out, r = two
     assert r["devices"] == 2 and r["complete"]
     # 10 episodes of 4-attempt chunks (every standing-policy task succeeds): chunks 0, 1, 2 of
-    # two groups; the look-ahead chunk 3 of the second group is dropped
-    assert r["shards"] == [["shard_00000.npz", 0, 4, 4], ["shard_00001.npz", 1, 4, 4], ["shard_00002.npz", 2, 4, 2]]
+    # two groups; chunk 2 hands out only the 2 attempts it needs; the look-ahead chunk 3 of the
+    # second group is dropped
+    assert r["shards"] == [["shard_00000.npz", 0, 4, 4], ["shard_00001.npz", 1, 4, 4], ["shard_00002.npz", 2, 2, 2]]
     assert r["killed"] == [1, False]
     assert len(set(r["hashes"])) == 1, "same seed, same dataset: twice and after a kill + resume"
     assert r["device_independent"], "a chunk's rollout differs between device 0 and device 1"

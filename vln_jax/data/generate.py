@@ -415,6 +415,7 @@ class RolloutOut(NamedTuple):
     outcome: Outcome
     iterations: jax.Array  # [] int32 loop iterations
     busy: jax.Array  # [] int32 slot-iterations that stepped an env (utilisation = busy / (it * B))
+    handed: jax.Array  # [] int32 attempts run: 0 .. handed-1 (the rest were not needed, see ``need``)
 
 
 class _Carry(NamedTuple):
@@ -500,6 +501,18 @@ def _strip(s: nav.NavState) -> nav.NavState:
 _ROLLOUTS: dict[tuple, tuple[physics.World, Callable]] = {}
 
 
+def need_arg(cfg: DatasetConfig, need: int | None) -> jax.Array:
+    """The rollout's ``need`` argument: ``need`` clipped to [1, Q], Q (the whole chunk) if None."""
+    q = cfg.attempts_per_chunk
+    return jnp.int32(q if need is None else min(max(int(need), 1), q))
+
+
+def kept_count(cfg: DatasetConfig, outcome: Outcome) -> int:
+    """Attempts of a finished rollout that ``Generator.finish`` would keep (before its limit)."""
+    oc = jax.device_get(outcome)
+    return int(np.sum(np.asarray(oc.finished) & (np.asarray(oc.success) | cfg.keep_failures)))
+
+
 def rollout_fn(cfg: DatasetConfig, live_progress: bool = False) -> tuple[physics.World, Callable]:
     """(world, jitted rollout) for ``cfg``, cached on everything the rollout depends on."""
     key = (cfg.physics, cfg.nav, cfg.expert, cfg.slots, cfg.attempts_per_chunk, cfg.store_images, cfg.task.task,
@@ -511,10 +524,14 @@ def rollout_fn(cfg: DatasetConfig, live_progress: bool = False) -> tuple[physics
 
 
 def make_rollout(world: physics.World, cfg: DatasetConfig, live_progress: bool = False):
-    """A jitted ``rollout(policy, tables, attempts, token) -> RolloutOut`` for one chunk.
+    """A jitted ``rollout(policy, tables, attempts, token, need) -> RolloutOut`` for one chunk.
 
     Slots B = ``cfg.slots``, attempts Q = ``cfg.attempts_per_chunk``, observations per attempt
     T + 1 = ``cfg.max_decisions + 1``; tables and attempts are arguments (any pool size).
+    ``need`` ([] int32, a run-time value): once ``need`` attempts have finished and would be kept
+    (successes, or all with ``keep_failures``), no further attempt is handed out; the ones
+    running finish. Attempts are handed out in order, so the first ``need`` kept attempts are the
+    same as with the whole chunk run (the last chunk of a dataset then runs only what it needs).
     ``live_progress``: report (iterations, finished, successes) to the chunk's listener every 8
     loop iterations through a host callback (JAX never caches programs with host callbacks on
     disk, so it is off for short CPU runs).
@@ -540,7 +557,8 @@ def make_rollout(world: physics.World, cfg: DatasetConfig, live_progress: bool =
 
         return jax.vmap(reset_one)(qis)
 
-    def rollout(policy: loco_policy.PolicyParams, tables: Tables, att: AttemptArrays, token: jax.Array) -> RolloutOut:
+    def rollout(policy: loco_policy.PolicyParams, tables: Tables, att: AttemptArrays, token: jax.Array,
+                need: jax.Array) -> RolloutOut:
         env = nav.NavEnv(world, policy, ncfg)
 
         def reset_slots(qis):
@@ -632,12 +650,15 @@ def make_rollout(world: physics.World, cfg: DatasetConfig, live_progress: bool =
             r = r._replace(action=r.action.at[qs, t].set(act.astype(jnp.int8), mode="drop"),
                            collided=r.collided.at[qs, t].set(new.collisions > s.collisions, mode="drop"))
             t = t + stepping.astype(jnp.int32)
-            # 4. hand the chunk's next attempts to the slots that finished (auto-reset)
+            # 4. hand the chunk's next attempts to the slots that finished (auto-reset), unless
+            #    ``need`` kept attempts have finished already
+            kept = o.finished & (o.success | cfg.keep_failures)  # [Q]
+            open_ = jnp.sum(kept.astype(jnp.int32)) < need
             rank = jnp.cumsum(finished.astype(jnp.int32)) - 1
             nq = c.next + rank
-            assign = finished & (nq < q_n)
+            assign = finished & (nq < q_n) & open_
             slot = jnp.where(assign, nq, jnp.where(finished, -1, c.slot))
-            nxt = jnp.minimum(c.next + jnp.sum(finished.astype(jnp.int32)), q_n)
+            nxt = jnp.where(open_, jnp.minimum(c.next + jnp.sum(finished.astype(jnp.int32)), q_n), c.next)
 
             def do_reset(args):
                 st_, house, rows = args
@@ -662,7 +683,7 @@ def make_rollout(world: physics.World, cfg: DatasetConfig, live_progress: bool =
                           busy=c.busy + jnp.sum(stepping.astype(jnp.int32)), rec=r, out=o)
 
         c = jax.lax.while_loop(cond, body, carry)
-        return RolloutOut(records=c.rec, outcome=c.out, iterations=c.it, busy=c.busy)
+        return RolloutOut(records=c.rec, outcome=c.out, iterations=c.it, busy=c.busy, handed=c.next)
 
     return sim_jit(rollout)
 
@@ -839,8 +860,11 @@ class Generator:
         atts = [sample_attempt(self.pool, self.cfg, k * q + i) for i in range(q)]
         return atts, attempt_arrays(self.pool, self.cfg, atts)
 
-    def launch(self, arrays: AttemptArrays) -> RolloutOut:
-        return self._rollout(self.policy, self.tables, jax.tree.map(jnp.asarray, arrays), jnp.int32(self.token))
+    def launch(self, arrays: AttemptArrays, need: int | None = None) -> RolloutOut:
+        """Start the chunk's rollout; ``need``: stop handing out attempts once this many would be
+        kept (default: run the whole chunk). See :func:`make_rollout`."""
+        return self._rollout(self.policy, self.tables, jax.tree.map(jnp.asarray, arrays), jnp.int32(self.token),
+                             need_arg(self.cfg, need))
 
     def listen(self, fn: Callable[[int, int, int], None] | None) -> None:
         with _listener_lock:
@@ -851,16 +875,17 @@ class Generator:
 
     def finish(self, atts: Sequence[Attempt], out: RolloutOut, first_index: int, limit: int) -> tuple[list[S.Episode], dict]:
         """Host: the kept episodes of a finished chunk (at most ``limit``), numbered from
-        ``first_index``; and the chunk's counts (attempts, successes, timings)."""
+        ``first_index``; and the chunk's counts (attempts run, successes, timings)."""
         t0 = time.perf_counter()
         host = jax.device_get(out)
         t_get = time.perf_counter() - t0
-        rec, oc = host.records, host.outcome
-        cfg = self.cfg
-        if not np.all(oc.finished):
-            raise RuntimeError(f"rollout ended with {int(np.sum(~oc.finished))} unfinished attempts "
+        rec, cfg = host.records, self.cfg
+        h = int(host.handed)  # attempts 0 .. h-1 ran
+        oc = jax.tree.map(lambda x: np.asarray(x)[:h], host.outcome)  # [h, ...]
+        if not np.all(oc.finished) or np.any(np.asarray(host.outcome.finished)[h:]):
+            raise RuntimeError(f"rollout ended with {int(np.sum(~oc.finished))} unfinished attempts of {h} run "
                                f"(iterations {int(host.iterations)}): a bug in the rollout loop")
-        success = np.asarray(oc.success)
+        success = oc.success
         keep = np.nonzero(success | cfg.keep_failures)[0][:limit]
         eps, texts = [], []
         for j, qi in enumerate(keep):
@@ -901,9 +926,9 @@ class Generator:
         failed = ~success
         fell = failed & np.asarray(oc.fell)
         timeout = failed & ~fell & (np.asarray(oc.control_steps) >= cfg.nav.max_control_steps)
-        # [Q] geodesic metres left at the attempt's last observation (to its current subtask's goal)
+        # [h] geodesic metres left at the attempt's last observation (to its current subtask's goal)
         ne = np.asarray(rec.geodesic)[np.arange(len(success)), np.asarray(oc.n_actions)]
-        stats = {"attempts": len(atts), "successes": int(np.sum(success)), "kept": len(eps),
+        stats = {"attempts": h, "successes": int(np.sum(success)), "kept": len(eps),
                  # why the failed attempts failed: fell, ran out of control steps, or ended otherwise
                  # (long-horizon: a stop too far from the target)
                  "failures": {"fell": int(np.sum(fell)), "timeout": int(np.sum(timeout)),
@@ -1041,7 +1066,7 @@ def generate(cfg: DatasetConfig, out: str, policy: loco_policy.PolicyParams, *, 
             info = m.shards[i]
             first = sum(s.episodes for s in m.shards[:i])
             atts, arr = gen.chunk_inputs(info.chunk)
-            eps, st = gen.finish(atts, gen.launch(arr), first, info.episodes)
+            eps, st = gen.finish(atts, gen.launch(arr, info.episodes), first, info.episodes)
             digest, size = S.write_shard(os.path.join(out, info.file), eps)
             if digest != info.sha256:
                 raise S.DatasetError(f"{info.file}: regenerated shard differs from the manifest's (sha256 "
@@ -1059,7 +1084,7 @@ def generate(cfg: DatasetConfig, out: str, policy: loco_policy.PolicyParams, *, 
                     f"episodes attempts; is the locomotion policy walking?")
             if pending is None:
                 atts, arr = gen.chunk_inputs(k)
-                pending = (k, atts, gen.launch(arr))
+                pending = (k, atts, gen.launch(arr, n_total - m.episodes))
             kk, atts, dev = pending
             # host work for the next chunk overlaps this chunk's rollout (skipped when this chunk
             # is expected to finish the dataset or reach max_shards)
@@ -1068,7 +1093,11 @@ def generate(cfg: DatasetConfig, out: str, policy: loco_policy.PolicyParams, *, 
             want_next = (max_shards is None or len(m.shards) + 1 < max_shards) and m.episodes + expect < n_total
             nxt = gen.chunk_inputs(kk + 1) if want_next else None
             jax.block_until_ready(dev)
-            pending = (kk + 1, nxt[0], gen.launch(nxt[1])) if nxt is not None else None
+            if nxt is not None:  # it needs at most what this chunk leaves to find
+                left = n_total - m.episodes
+                pending = (kk + 1, nxt[0], gen.launch(nxt[1], left - min(kept_count(cfg, dev.outcome), left)))
+            else:
+                pending = None
             eps, st = gen.finish(atts, dev, m.episodes, n_total - m.episodes)
             commit_shard(out, m, cfg, shard_name(kk), kk, eps, st)
             state["base_att"], state["base_succ"] = m.attempts, m.successes

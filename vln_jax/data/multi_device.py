@@ -102,18 +102,19 @@ _SHARDED: dict[tuple, Callable] = {}
 
 
 def sharded_rollout_fn(cfg: G.DatasetConfig, mesh: Mesh) -> Callable:
-    """Jitted ``rollout(policy, tables, attempts [D, Q, ...], token) -> RolloutOut`` with a
-    leading device axis on every output leaf: ``generate``'s chunk rollout per device."""
+    """Jitted ``rollout(policy, tables, attempts [D, Q, ...], token, need) -> RolloutOut`` with a
+    leading device axis on every output leaf: ``generate``'s chunk rollout per device (each
+    chunk stops handing out attempts once it alone has ``need`` kept ones)."""
     key = (cfg.physics, cfg.nav, cfg.expert, cfg.slots, cfg.attempts_per_chunk, cfg.store_images, cfg.task.task,
            tuple(d.id for d in mesh.devices.flat))
     if key not in _SHARDED:
         _, roll = G.rollout_fn(cfg, live_progress=False)
 
-        def local(policy, tables, att, token):  # noqa: ANN001, ANN202
-            out = roll(policy, tables, jax.tree.map(lambda x: x[0], att), token)  # this device's chunk
+        def local(policy, tables, att, token, need):  # noqa: ANN001, ANN202
+            out = roll(policy, tables, jax.tree.map(lambda x: x[0], att), token, need)  # this device's chunk
             return jax.tree.map(lambda x: x[None], out)
 
-        f = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(), P(AXIS), P()), out_specs=P(AXIS),
+        f = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(), P(AXIS), P(), P()), out_specs=P(AXIS),
                           check_vma=False)
         _SHARDED[key] = sim_jit(f)
     return _SHARDED[key]
@@ -152,13 +153,19 @@ class MultiDeviceGenerator:
         arr = jax.tree.map(lambda *xs: np.stack(xs), *[a for _, a in per])
         return [a for a, _ in per], arr
 
-    def launch(self, arr: G.AttemptArrays) -> G.RolloutOut:
-        return self._rollout(self.gen.policy, self.gen.tables, jax.device_put(arr, self.att_sharding), self.token)
+    def launch(self, arr: G.AttemptArrays, need: int | None = None) -> G.RolloutOut:
+        """Start the group; ``need``: every chunk stops handing out attempts once it has this many
+        kept ones (default: whole chunks)."""
+        return self._rollout(self.gen.policy, self.gen.tables, jax.device_put(arr, self.att_sharding), self.token,
+                             self._need(need))
+
+    def _need(self, need: int | None) -> jax.Array:
+        return jax.device_put(G.need_arg(self.cfg, need), NamedSharding(self.mesh, P()))
 
     def lower(self, arr: G.AttemptArrays):  # noqa: ANN201
         """The jitted rollout lowered for these inputs (``.compile()`` for an ahead-of-time compile)."""
         return self._rollout.lower(self.gen.policy, self.gen.tables, jax.device_put(arr, self.att_sharding),
-                                   self.token)
+                                   self.token, self._need(None))
 
     def finish(self, atts: Sequence[G.Attempt], host: G.RolloutOut, d: int, first_index: int,
                limit: int) -> tuple[list[S.Episode], dict]:
@@ -211,7 +218,7 @@ def generate_parallel(cfg: G.DatasetConfig, out: str, policy: loco_policy.Policy
     for g in range(0, len(redo), d_n):
         idx = redo[g: g + d_n]
         atts, arr = mg.inputs([m.shards[i].chunk for i in idx])
-        host = jax.device_get(mg.launch(arr))
+        host = jax.device_get(mg.launch(arr, max(m.shards[i].episodes for i in idx)))
         for d, i in enumerate(idx):
             info = m.shards[i]
             first = sum(s.episodes for s in m.shards[:i])
@@ -245,7 +252,7 @@ def generate_parallel(cfg: G.DatasetConfig, out: str, policy: loco_policy.Policy
             if pending is None:
                 ks = group(j)
                 atts, arr = mg.inputs(ks)
-                pending = (ks, atts, mg.launch(arr))
+                pending = (ks, atts, mg.launch(arr, target - m.episodes))
             ks, atts, dev = pending
             rate = m.successes / m.attempts if m.attempts else 1.0
             expect = len(ks) * q * (1.0 if cfg.keep_failures else rate)
@@ -258,7 +265,11 @@ def generate_parallel(cfg: G.DatasetConfig, out: str, policy: loco_policy.Policy
             t0 = time.perf_counter()
             host = jax.device_get(dev)
             wait_s = time.perf_counter() - t0
-            pending = (nxt[0], nxt[1], mg.launch(nxt[2])) if nxt is not None else None
+            if nxt is not None:  # each chunk needs at most what this group leaves to find
+                left = target - m.episodes
+                pending = (nxt[0], nxt[1], mg.launch(nxt[2], left - min(G.kept_count(cfg, host.outcome), left)))
+            else:
+                pending = None
             for d, k in enumerate(ks):
                 if not room():
                     break
