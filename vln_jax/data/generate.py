@@ -10,7 +10,9 @@ Pipeline (one *chunk* = ``DatasetConfig.attempts_per_chunk`` attempts = one shar
 3. :func:`make_rollout` steps ``B`` envs (each in its own house) by the PD expert on its current
    subtask's field (stop on arrival in long-horizon mode) in one ``lax.while_loop``; a slot whose
    episode ended takes the next attempt of the chunk (auto-reset), so the batch stays full until
-   the chunk's queue is empty. Per observation it records the robot pose, the camera pose, the
+   the chunk's queue is empty, or until the chunk has as many kept episodes as the dataset still
+   needs (then only the running attempts finish: the last chunk runs what it needs, and the
+   episodes are those the whole chunk would give). Per observation it records the robot pose, the camera pose, the
    geodesic distance, the subtask, the room, per-frame semantic tag counts and depth statistics
    (and the frames when ``store_images``); per action the action and whether it touched the house.
 4. Host: successful episodes (all, with ``keep_failures``) get their instructions (trajectory
