@@ -56,8 +56,8 @@ Train step
 ----------
 :func:`train_on_batch`: ``vmap(navigator.apply)`` over the batch (``loop._batch_logits``, with
 dropout), :func:`masked_cross_entropy` on ``actions`` / ``valid``, ``optim.update`` with
-``nn.decay_mask`` -- the teacher-forced loop's step. :func:`train_from_buffer` scans ``steps``
-of them, each on a fresh uniform minibatch of the buffer, in one jitted call;
+``nn.decay_mask`` -- the teacher-forced loop's step. :func:`train_from_buffer` runs ``steps``
+of them (:func:`buffer_step`), each on a fresh uniform minibatch of the buffer;
 :func:`buffer_eval` is the deterministic loss / accuracy / logits over a buffer's rows.
 
 Schedules (:func:`plan`, ``beta_i = beta0 * beta_decay ** i``, :func:`betas`)
@@ -467,21 +467,29 @@ def train_on_batch(params, opt_state: optim.OptState, b: Mapping[str, jax.Array]
 batch_step = jax.jit(train_on_batch, static_argnames=("ncfg", "ocfg"))
 
 
-@functools.partial(jax.jit, static_argnames=("ncfg", "ocfg", "steps", "batch_size"))
+@functools.partial(jax.jit, static_argnames=("ncfg", "ocfg", "batch_size"))
+def buffer_step(params, opt_state: optim.OptState, buf: Buffer, key: jax.Array, ncfg: NavigatorConfig,
+                ocfg: OptimConfig, batch_size: int):  # noqa: ANN001, ANN201
+    """One train step on ``batch_size`` episodes sampled from ``buf``: ``(params, opt_state, stats)``."""
+    k_s, k_d = jax.random.split(key)
+    b = buffer_sample(buf, k_s, batch_size)
+    return train_on_batch(params, opt_state, {k: b[k] for k in TRAIN_KEYS}, k_d, ncfg, ocfg)
+
+
 def train_from_buffer(params, opt_state: optim.OptState, buf: Buffer, key: jax.Array, ncfg: NavigatorConfig,
                       ocfg: OptimConfig, steps: int, batch_size: int):  # noqa: ANN001, ANN201
-    """``steps`` train steps, each on ``batch_size`` episodes sampled from ``buf`` (one
-    ``lax.scan``): ``(params, opt_state, stats)`` with every stat ``[steps]``."""
+    """``steps`` :func:`buffer_step` calls, each on a fresh minibatch (keys ``split(key, steps)``):
+    ``(params, opt_state, stats)`` with every stat ``[steps]``, all on the device.
 
-    def body(carry, k):  # noqa: ANN001, ANN202
-        p, o = carry
-        k_s, k_d = jax.random.split(k)
-        b = buffer_sample(buf, k_s, batch_size)
-        p, o, st = train_on_batch(p, o, {k2: b[k2] for k2 in TRAIN_KEYS}, k_d, ncfg, ocfg)
-        return (p, o), st
-
-    (params, opt_state), stats = jax.lax.scan(body, (params, opt_state), jax.random.split(key, steps))
-    return params, opt_state, stats
+    The steps are dispatched one by one from Python (asynchronously: no host round trip), not
+    scanned: a ``lax.scan`` over steps puts the navigator's time scan and its gradient inside a
+    second loop, and on the CPU that ran each step 10x slower at T = 40 and 15x at T = 160
+    decisions than the same step alone (NOTES.md, session 18)."""
+    stats = []
+    for k in jax.random.split(key, steps):
+        params, opt_state, st = buffer_step(params, opt_state, buf, k, ncfg, ocfg, batch_size)
+        stats.append(st)
+    return params, opt_state, jax.tree.map(lambda *xs: jnp.stack(xs), *stats)
 
 
 @functools.partial(jax.jit, static_argnames=("ncfg", "rows"))
