@@ -62,9 +62,15 @@ def _frames(eps):
 @pytest.fixture(scope="module")
 def native(tmp_path_factory):
     root = str(tmp_path_factory.mktemp("native"))
+    # the process's rollout for this setup may have been built for the shared dataset (failures
+    # not kept): make sure it was, then check that ``keep_failures`` still reaches it (it is a
+    # run-time argument, ``G.Need``): the last chunk, 2 episodes short, hands out only 2 attempts
+    G.rollout_fn(helpers.r2r_dataset_config())
     m = helpers.generate_fresh(DCFG, root, G.standing_policy())  # shares the shared r2r dataset's program
+    assert [s.attempts for s in m.shards] == [4, 2], [(s.attempts, s.episodes) for s in m.shards]
     eps, errors = S.load_dataset(root, images=False)
     assert not errors and len(eps) == 6 and len({int(e.fields["house_seed"]) for e in eps}) == 2
+    assert sum(not e.fields["success"] for e in eps) > 0  # failures are kept
     rng = np.random.default_rng(0)
     for e, t in zip(eps, LENGTHS, strict=True):
         assert e.num_actions >= t

@@ -503,10 +503,20 @@ def _strip(s: nav.NavState) -> nav.NavState:
 _ROLLOUTS: dict[tuple, tuple[physics.World, Callable]] = {}
 
 
-def need_arg(cfg: DatasetConfig, need: int | None) -> jax.Array:
-    """The rollout's ``need`` argument: ``need`` clipped to [1, Q], Q (the whole chunk) if None."""
+class Need(NamedTuple):
+    """The rollout's stopping rule, run-time values (so one compiled rollout serves every
+    ``need`` and both values of ``keep_failures``): stop handing out attempts once ``count``
+    finished attempts would be kept."""
+
+    count: jax.Array  # [] int32 kept attempts wanted, 1 .. Q
+    keep_failures: jax.Array  # [] bool: failed attempts are kept too (``DatasetConfig.keep_failures``)
+
+
+def need_arg(cfg: DatasetConfig, need: int | None) -> Need:
+    """The rollout's ``need`` argument: ``need`` clipped to [1, Q], Q (the whole chunk) if None,
+    with ``cfg.keep_failures``."""
     q = cfg.attempts_per_chunk
-    return jnp.int32(q if need is None else min(max(int(need), 1), q))
+    return Need(jnp.int32(q if need is None else min(max(int(need), 1), q)), jnp.bool_(cfg.keep_failures))
 
 
 def kept_count(cfg: DatasetConfig, outcome: Outcome) -> int:
@@ -530,9 +540,9 @@ def make_rollout(world: physics.World, cfg: DatasetConfig, live_progress: bool =
 
     Slots B = ``cfg.slots``, attempts Q = ``cfg.attempts_per_chunk``, observations per attempt
     T + 1 = ``cfg.max_decisions + 1``; tables and attempts are arguments (any pool size).
-    ``need`` ([] int32, a run-time value): once ``need`` attempts have finished and would be kept
-    (successes, or all with ``keep_failures``), no further attempt is handed out; the ones
-    running finish. Attempts are handed out in order, so the first ``need`` kept attempts are the
+    ``need`` (:class:`Need`, run-time values from :func:`need_arg`): once ``need.count`` attempts
+    have finished and would be kept (successes, or all with ``need.keep_failures``), no further
+    attempt is handed out; the ones running finish. Attempts are handed out in order, so the first ``need`` kept attempts are the
     same as with the whole chunk run (the last chunk of a dataset then runs only what it needs).
     ``live_progress``: report (iterations, finished, successes) to the chunk's listener every 8
     loop iterations through a host callback (JAX never caches programs with host callbacks on
@@ -560,7 +570,7 @@ def make_rollout(world: physics.World, cfg: DatasetConfig, live_progress: bool =
         return jax.vmap(reset_one)(qis)
 
     def rollout(policy: loco_policy.PolicyParams, tables: Tables, att: AttemptArrays, token: jax.Array,
-                need: jax.Array) -> RolloutOut:
+                need: Need) -> RolloutOut:
         env = nav.NavEnv(world, policy, ncfg)
 
         def reset_slots(qis):
@@ -654,8 +664,8 @@ def make_rollout(world: physics.World, cfg: DatasetConfig, live_progress: bool =
             t = t + stepping.astype(jnp.int32)
             # 4. hand the chunk's next attempts to the slots that finished (auto-reset), unless
             #    ``need`` kept attempts have finished already
-            kept = o.finished & (o.success | cfg.keep_failures)  # [Q]
-            open_ = jnp.sum(kept.astype(jnp.int32)) < need
+            kept = o.finished & (o.success | need.keep_failures)  # [Q]
+            open_ = jnp.sum(kept.astype(jnp.int32)) < need.count
             rank = jnp.cumsum(finished.astype(jnp.int32)) - 1
             nq = c.next + rank
             assign = finished & (nq < q_n) & open_

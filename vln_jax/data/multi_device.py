@@ -159,7 +159,7 @@ class MultiDeviceGenerator:
         return self._rollout(self.gen.policy, self.gen.tables, jax.device_put(arr, self.att_sharding), self.token,
                              self._need(need))
 
-    def _need(self, need: int | None) -> jax.Array:
+    def _need(self, need: int | None) -> G.Need:
         return jax.device_put(G.need_arg(self.cfg, need), NamedSharding(self.mesh, P()))
 
     def lower(self, arr: G.AttemptArrays):  # noqa: ANN201
