@@ -85,3 +85,20 @@ def check_report_seen(out: str, n: int) -> dict:
     o = res["summary"]["overall"]
     assert all(np.isfinite(o[k]) for k in ("success", "oracle_success", "ne", "spl", "progress"))
     return res
+
+
+def test_bank_digest_follows_contents():
+    """The evaluation's compiled-rollout cache keys a bank (baked into the program) by this
+    digest: the same arrays give the same key, one changed entry a new one."""
+    from vln_jax.eval.run import bank_digest
+    from vln_jax.model.memory import build_bank
+
+    rng = np.random.default_rng(0)
+    feats, acts = rng.normal(size=(6, 8)).astype(np.float32), rng.integers(0, 3, 6)
+    a = build_bank(feats, acts, capacity=8, num_actions=3)
+    assert bank_digest(a) == bank_digest(build_bank(feats.copy(), acts.copy(), capacity=8, num_actions=3))
+    f2, a2 = feats.copy(), acts.copy()
+    f2[2, 0] += 1.0
+    a2[0] = (a2[0] + 1) % 3
+    assert bank_digest(build_bank(f2, acts, capacity=8, num_actions=3)) != bank_digest(a)
+    assert bank_digest(build_bank(feats, a2, capacity=8, num_actions=3)) != bank_digest(a)

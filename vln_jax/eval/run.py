@@ -24,6 +24,7 @@ that records none makes the overlap unknown (said in the report), never guessed.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import time
@@ -277,6 +278,16 @@ def cached_slim_rollout(key: tuple, build: Callable[[], tuple[nav.NavEnv, Callab
     return _RUNS[key]
 
 
+def bank_digest(bank) -> str:  # noqa: ANN001
+    """sha256 of a long-term memory bank's arrays (features, actions, valid) and shapes."""
+    h = hashlib.sha256()
+    for x in jax.device_get(tuple(bank)):
+        x = np.ascontiguousarray(x)
+        h.update(f"{x.dtype}{x.shape}".encode())
+        h.update(x.tobytes())
+    return h.hexdigest()
+
+
 def _results(sl: Slim, gt_length: np.ndarray) -> list[dict[str, Any]]:
     """closed_loop.episode_results on the slim outputs (it reads only these fields)."""
     s0 = types.SimpleNamespace(distance=sl.d0, data=types.SimpleNamespace(qpos=sl.qpos0))
@@ -406,7 +417,9 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
                 raise EvalError(str(e)) from None
             notes.extend(bank_doc.pop("notes"))
             log(f"long-term bank: {bank_doc['kept']} entries from {bank_doc['episodes']} episodes of {ecfg.bank}")
-            bank_key = (ecfg.bank, ecfg.bank_episodes, ecfg.bank_capacity, ckpt)
+            # the bank is baked into the compiled rollout as a constant: key it by its contents (a
+            # re-saved checkpoint or a regenerated bank dataset at the same paths makes a new bank)
+            bank_key = ("bank", bank_digest(bank))
         elif ncfg.uses_short:
             notes.append(f"navigator.memory={ncfg.memory!r} without a long-term bank (pass --bank TRAIN_DATA): "
                          f"the short-term memory only")
