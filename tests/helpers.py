@@ -152,3 +152,24 @@ def lh_dataset_config():  # noqa: ANN201
 def shared_lh_dataset(tmp_path_factory) -> str:  # noqa: ANN001
     """``lh_dataset_config()`` generated once per test session (see ``shared_dataset``)."""
     return shared_dataset(tmp_path_factory, "lh", lh_dataset_config(), standing_policy())
+
+
+SHIPPED_SECONDS, SHIPPED_WARMUP_S = 4.0, 1.0  # rollout length; velocity statistics after the warm-up
+SHIPPED_PER_COMMAND = 4  # envs per command
+SHIPPED_MODES = tuple(m for m in (0, 1, 2) for _ in range(SHIPPED_PER_COMMAND))  # forward, left, right
+
+
+def shipped_flat_rollout(params: PolicyParams, meta: dict):  # noqa: ANN201
+    """(cfg, carry, batch, end): a locomotion policy on the MJX flat floor, noise and pushes off
+    (``bench.locomotion``'s flat condition), 4 envs per command (forward, turn left, turn right;
+    ``SHIPPED_MODES``), ``SHIPPED_SECONDS`` long with statistics after ``SHIPPED_WARMUP_S``.
+    tests/locomotion/test_shipped_policy.py and test_sim2sim.py both use it, so its reset and
+    rollout are one compile per suite (the persistent cache serves the second file)."""
+    from bench import locomotion as L
+
+    cfg = L.eval_config(L.env_config_from_meta(meta), "flat", 0)
+    env = L.flat_env(cfg)
+    steps, warm = int(round(SHIPPED_SECONDS / cfg.ctrl_dt)), int(round(SHIPPED_WARMUP_S / cfg.ctrl_dt))
+    carry, batch = L.make_reset(env)(jax.random.PRNGKey(0), jnp.asarray(SHIPPED_MODES, jnp.int32))
+    end = L.make_rollout(env, warmup_steps=warm)(params, carry, batch, n_steps=steps)
+    return cfg, env, carry, batch, end

@@ -1,7 +1,8 @@
 """The shipped locomotion policy (data/policies/go2_joystick/policy.npz) on the MJX flat floor,
-noise and pushes off: 4 envs stay upright for 2 s and walk > 0.8 m forward under 0.6 m/s
-(1.2 m if tracked from the first step); 4 envs per turn command turn by 1.0 rad (0.5 rad/s for
-2 s) within 15%. One batched rollout of 12 envs, compiled once. A missing file fails (it is
+noise and pushes off: 4 envs stay upright for 4 s and walk > 1.6 m forward under 0.6 m/s
+(2.4 m if tracked from the first step); 4 envs per turn command turn by 2.0 rad (0.5 rad/s for
+4 s) within 15%. One batched rollout of 12 envs (``tests.helpers.shipped_flat_rollout``, which
+test_sim2sim shares), compiled once. A missing file fails (it is
 committed). The bad-input test always runs: missing, truncated and mis-sized policy files
 raise PolicyFileError naming the file (and the size mismatch), also through the benchmark CLI.
 """
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 
 from bench import locomotion as L
+from tests import helpers
 from vln_jax.locomotion import env as E
 from vln_jax.locomotion import policy as P
 
@@ -24,9 +26,8 @@ SHIPPED = pathlib.Path(
         "VLN_LOCOMOTION_POLICY", pathlib.Path(__file__).resolve().parents[2] / L.DEFAULT_POLICY
     )
 )
-SECONDS = 2.0
-N = 4  # envs per command
-MODES = [0] * N + [1] * N + [2] * N  # forward, turn left, turn right (command_table rows)
+SECONDS = helpers.SHIPPED_SECONDS
+N = helpers.SHIPPED_PER_COMMAND  # envs per command: forward, turn left, turn right (command_table rows)
 
 
 def _yaw(qpos: np.ndarray) -> np.ndarray:
@@ -39,11 +40,7 @@ def run():
     if not SHIPPED.is_file():
         pytest.fail(f"shipped locomotion policy {SHIPPED} is missing: it must be committed")
     params, meta = P.load_policy(str(SHIPPED), obs_size=E.OBS_SIZE)
-    cfg = L.eval_config(L.env_config_from_meta(meta), "flat", 0)
-    env = L.flat_env(cfg)
-    carry, batch = L.make_reset(env)(jax.random.PRNGKey(0), jnp.asarray(MODES, jnp.int32))
-    steps = int(round(SECONDS / cfg.ctrl_dt))
-    end = L.make_rollout(env)(params, carry, batch, n_steps=steps)
+    cfg, _, carry, _, end = helpers.shipped_flat_rollout(params, meta)
     q0, q1 = np.asarray(carry.data.qpos, np.float64), np.asarray(end.data.qpos, np.float64)
     return dict(cfg=cfg, q0=q0, q1=q1, fell=np.asarray(end.fell), table=L.command_table(cfg))
 
@@ -54,7 +51,8 @@ def test_shipped_policy_stays_upright_and_walks_forward(run):
     yaw0 = _yaw(q0)
     heading = np.stack([np.cos(yaw0), np.sin(yaw0)], -1)
     fwd = np.sum((q1[:, :2] - q0[:, :2]) * heading, -1)
-    assert np.all(fwd > 0.8), f"forward progress {np.round(fwd, 3)} m in {SECONDS} s (need > 0.8)"
+    need = 0.4 * SECONDS  # two thirds of the commanded 0.6 m/s, from a standstill
+    assert np.all(fwd > need), f"forward progress {np.round(fwd, 3)} m in {SECONDS} s (need > {need})"
     assert np.all(q1[:, 2] > run["cfg"].min_height + 0.05), f"trunk heights {q1[:, 2]}"
 
 
@@ -63,7 +61,7 @@ def test_shipped_policy_turns_by_the_commanded_angle(run, which, sign):
     sl = slice(which * N, (which + 1) * N)
     q0, q1, fell = run["q0"][sl], run["q1"][sl], run["fell"][sl]
     assert not fell.any(), f"fell while turning: {fell}"
-    expected = run["table"][which, 2] * SECONDS  # +-1.0 rad
+    expected = run["table"][which, 2] * SECONDS  # +-2.0 rad
     assert np.sign(expected) == sign
     turned = np.angle(np.exp(1j * (_yaw(q1) - _yaw(q0))))  # wrapped to (-pi, pi]
     assert np.all(np.abs(turned - expected) <= 0.15 * abs(expected)), (

@@ -23,6 +23,7 @@ import pytest
 from mujoco import mjx
 
 from bench import locomotion as L
+from tests import helpers
 from vln_jax.locomotion import env as E
 from vln_jax.locomotion import policy as P
 from vln_jax.locomotion.config import LocomotionConfig
@@ -35,8 +36,10 @@ SHIPPED = pathlib.Path(
         "VLN_LOCOMOTION_POLICY", pathlib.Path(__file__).resolve().parents[2] / L.DEFAULT_POLICY
     )
 )
-SECONDS, WARMUP_S = 4.0, 1.0  # forward run; the first second (from standstill) is not scored
-N_MJX = 4
+# forward run, the first second (from standstill) not scored: the MJX side is test_shipped_policy's
+# rollout (tests.helpers.shipped_flat_rollout: 4 envs per command, forward first), one compile
+SECONDS, WARMUP_S = helpers.SHIPPED_SECONDS, helpers.SHIPPED_WARMUP_S
+N_MJX = helpers.SHIPPED_PER_COMMAND  # the forward envs, rerun in C MuJoCo
 
 
 def mujoco_observation(d: mujoco.MjData, last_act: np.ndarray, command: np.ndarray) -> np.ndarray:
@@ -150,15 +153,16 @@ def test_shipped_policy_tracks_forward_in_c_mujoco_like_mjx(pol):
     if not SHIPPED.is_file():
         pytest.fail(f"shipped locomotion policy {SHIPPED} is missing: it must be committed")
     params, meta = P.load_policy(str(SHIPPED), obs_size=E.OBS_SIZE)
-    cfg = L.eval_config(L.env_config_from_meta(meta), "flat", 0)
-    env = L.flat_env(cfg)
+    cfg, env, carry, batch, end = helpers.shipped_flat_rollout(params, meta)
     steps, warm = int(round(SECONDS / cfg.ctrl_dt)), int(round(WARMUP_S / cfg.ctrl_dt))
     table = L.command_table(cfg)
-    carry, batch = L.make_reset(env)(jax.random.PRNGKey(0), jnp.zeros(N_MJX, jnp.int32))
-    end = L.make_rollout(env, warmup_steps=warm)(params, carry, batch, n_steps=steps)
-    row = L.summarize(end.stats, np.asarray(end.fell), np.asarray(end.fell_env), "forward", table)
-    assert row["falls"] == 0.0, f"MJX: the shipped policy fell under forward 0.6 m/s: {row}"
-    err_mjx = row["tracking_err"]
+    assert list(helpers.SHIPPED_MODES[:N_MJX]) == [0] * N_MJX  # the forward envs come first
+    fell = np.asarray(end.fell)[:N_MJX]
+    assert not fell.any(), f"MJX: the shipped policy fell under forward 0.6 m/s: {fell}"
+    # the forward command's statistics (the stats are kept per command, so the turning envs of
+    # the batch do not enter them)
+    fwd = L.summarize(end.stats, fell, np.asarray(end.fell_env)[:N_MJX], "forward", table)["per_command"]["forward"]
+    err_mjx = fwd["tracking_err"]
 
     errs = []
     for i in range(N_MJX):
@@ -174,5 +178,5 @@ def test_shipped_policy_tracks_forward_in_c_mujoco_like_mjx(pol):
     # tracker must not make float noise between the simulators fail the test)
     assert err_c <= 2.0 * max(err_mjx, 0.025), (
         f"C-MuJoCo forward tracking error {err_c:.3f} (per env {np.round(errs, 3)}) is more "
-        f"than 2x MJX's {err_mjx:.3f} (mean body vx MJX {row['mean_vx_m_s']:.3f} m/s)"
+        f"than 2x MJX's {err_mjx:.3f} (mean body vx MJX {fwd['mean_vx_m_s']:.3f} m/s)"
     )
