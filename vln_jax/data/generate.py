@@ -542,8 +542,9 @@ def make_rollout(world: physics.World, cfg: DatasetConfig, live_progress: bool =
     T + 1 = ``cfg.max_decisions + 1``; tables and attempts are arguments (any pool size).
     ``need`` (:class:`Need`, run-time values from :func:`need_arg`): once ``need.count`` attempts
     have finished and would be kept (successes, or all with ``need.keep_failures``), no further
-    attempt is handed out; the ones running finish. Attempts are handed out in order, so the first ``need`` kept attempts are the
-    same as with the whole chunk run (the last chunk of a dataset then runs only what it needs).
+    attempt is handed out; the ones running finish. Attempts are handed out in order, so the
+    first ``need.count`` kept attempts are the same as with the whole chunk run (the last chunk
+    of a dataset then runs only what it needs).
     ``live_progress``: report (iterations, finished, successes) to the chunk's listener every 8
     loop iterations through a host callback (JAX never caches programs with host callbacks on
     disk, so it is off for short CPU runs).
