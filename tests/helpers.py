@@ -159,8 +159,18 @@ SHIPPED_PER_COMMAND = 4  # envs per command
 SHIPPED_MODES = tuple(m for m in (0, 1, 2) for _ in range(SHIPPED_PER_COMMAND))  # forward, left, right
 
 
-def shipped_flat_rollout(params: PolicyParams, meta: dict):  # noqa: ANN201
-    """(cfg, carry, batch, end): a locomotion policy on the MJX flat floor, noise and pushes off
+class ShippedRun(NamedTuple):
+    cfg: object  # the LocomotionConfig of the flat condition
+    env: object  # the JoystickEnv
+    carry: object  # bench.locomotion Carry at the start [B]
+    batch: object  # bench.locomotion EnvBatch [B]
+    end: object  # Carry at the end [B]
+    steps: int  # control steps rolled out
+    warm: int  # control steps before the statistics start
+
+
+def shipped_flat_rollout(params: PolicyParams, meta: dict) -> ShippedRun:
+    """A locomotion policy on the MJX flat floor, noise and pushes off
     (``bench.locomotion``'s flat condition), 4 envs per command (forward, turn left, turn right;
     ``SHIPPED_MODES``), ``SHIPPED_SECONDS`` long with statistics after ``SHIPPED_WARMUP_S``.
     tests/locomotion/test_shipped_policy.py and test_sim2sim.py both use it, so its reset and
@@ -172,4 +182,4 @@ def shipped_flat_rollout(params: PolicyParams, meta: dict):  # noqa: ANN201
     steps, warm = int(round(SHIPPED_SECONDS / cfg.ctrl_dt)), int(round(SHIPPED_WARMUP_S / cfg.ctrl_dt))
     carry, batch = L.make_reset(env)(jax.random.PRNGKey(0), jnp.asarray(SHIPPED_MODES, jnp.int32))
     end = L.make_rollout(env, warmup_steps=warm)(params, carry, batch, n_steps=steps)
-    return cfg, env, carry, batch, end
+    return ShippedRun(cfg, env, carry, batch, end, steps, warm)

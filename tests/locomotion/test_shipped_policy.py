@@ -40,7 +40,7 @@ def run():
     if not SHIPPED.is_file():
         pytest.fail(f"shipped locomotion policy {SHIPPED} is missing: it must be committed")
     params, meta = P.load_policy(str(SHIPPED), obs_size=E.OBS_SIZE)
-    cfg, _, carry, _, end = helpers.shipped_flat_rollout(params, meta)
+    cfg, _, carry, _, end, _, _ = helpers.shipped_flat_rollout(params, meta)
     q0, q1 = np.asarray(carry.data.qpos, np.float64), np.asarray(end.data.qpos, np.float64)
     return dict(cfg=cfg, q0=q0, q1=q1, fell=np.asarray(end.fell), table=L.command_table(cfg))
 

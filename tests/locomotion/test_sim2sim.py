@@ -36,9 +36,9 @@ SHIPPED = pathlib.Path(
         "VLN_LOCOMOTION_POLICY", pathlib.Path(__file__).resolve().parents[2] / L.DEFAULT_POLICY
     )
 )
-# forward run, the first second (from standstill) not scored: the MJX side is test_shipped_policy's
-# rollout (tests.helpers.shipped_flat_rollout: 4 envs per command, forward first), one compile
-SECONDS, WARMUP_S = helpers.SHIPPED_SECONDS, helpers.SHIPPED_WARMUP_S
+# forward run of 4 s, the first second (from standstill) not scored: the MJX side is
+# test_shipped_policy's rollout (tests.helpers.shipped_flat_rollout: 4 envs per command, forward
+# first), one compile
 N_MJX = helpers.SHIPPED_PER_COMMAND  # the forward envs, rerun in C MuJoCo
 
 
@@ -153,8 +153,7 @@ def test_shipped_policy_tracks_forward_in_c_mujoco_like_mjx(pol):
     if not SHIPPED.is_file():
         pytest.fail(f"shipped locomotion policy {SHIPPED} is missing: it must be committed")
     params, meta = P.load_policy(str(SHIPPED), obs_size=E.OBS_SIZE)
-    cfg, env, carry, batch, end = helpers.shipped_flat_rollout(params, meta)
-    steps, warm = int(round(SECONDS / cfg.ctrl_dt)), int(round(WARMUP_S / cfg.ctrl_dt))
+    cfg, env, carry, batch, end, steps, warm = helpers.shipped_flat_rollout(params, meta)
     table = L.command_table(cfg)
     assert list(helpers.SHIPPED_MODES[:N_MJX]) == [0] * N_MJX  # the forward envs come first
     fell = np.asarray(end.fell)[:N_MJX]
