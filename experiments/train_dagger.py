@@ -147,7 +147,7 @@ def build(args: argparse.Namespace, dcfg, log=print):  # noqa: ANN001, ANN201
         arrays = shard_data.encode_native(ds, tok, ncfg.vision, ncfg.language.max_len, ncfg.num_actions,
                                           args.t_max, args.render_batch)
         supervised = D.buffer_from_arrays(arrays, dcfg.frame_dtype)
-        log(f"stored expert data: {n} episodes x {arrays.rgb.shape[1]} steps, {int(arrays.valid.sum())} valid")
+        log(f"stored expert data: {n} episodes x {arrays.t_max} steps, {int(arrays.valid.sum())} valid")
     run_config = {
         "vocab": loop.vocab_fingerprint(tok),
         "train": {"data_dir": os.path.abspath(args.data), "episodes": n, "init": args.init or None,

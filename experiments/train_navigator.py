@@ -4,15 +4,18 @@
         [--preset small|paper] [--iterations 1000] [--batch-size 8] [--val-every 100] \
         [--ckpt-every 100] [--seed 0] [--lr 1e-5] [--split episode|house] \
         [--precision float32|bfloat16] [--t-max N] [--num-actions 3|4] [--render-batch 256] \
-        [--memory none|short_long|topological|combined]
+        [--frames auto|memory|rerender] [--frame-memory-gib 32] [--memory none|short_long|topological|combined]
 
 --data DIR: a native dataset (DIR/manifest.json, written by experiments.generate_dataset:
 frames re-rendered from the stored camera poses, tokens and vocab.txt from the dataset, depth
 normalised with the training split's statistics, 3 actions for R2R data and 4 with stop for
 long-horizon data; --num-actions defaults to the dataset's and must agree with it) or a folder
 of VLN-Go2-Matterport episode folders (3 actions, a vocab trained on the instructions).
-Every episode is held in memory preprocessed; re-rendering is fast on a GPU, on CPU use small
-datasets.
+Native frames are re-rendered: all on load and held raw in host memory (uint8 RGB + float32
+depth, 7 bytes per pixel of the real steps) when they fit in --frame-memory-gib, else each
+batch's frames when it is drawn (--frames rerender: no host memory, one render per batch; the
+same frames). The navigator's preprocessing runs on the device, per batch. Re-rendering is fast
+on a GPU; on CPU use small datasets.
 
 --memory: the navigator's memory variant (``NavigatorConfig.memory``, saved in the checkpoint's
 config, so ``experiments.evaluate`` and ``experiments.train_dagger --init`` pick it up).
@@ -55,6 +58,11 @@ def main(argv: list[str] | None = None) -> int:
                          "long-horizon; folders: 3)")
     ap.add_argument("--render-batch", type=int, default=256,
                     help="cameras per re-render call (native data)")
+    ap.add_argument("--frames", default="auto", choices=("auto", "memory", "rerender"),
+                    help="native data: hold every raw frame in host memory, or re-render each "
+                         "batch's frames when drawn (auto: memory when they fit --frame-memory-gib)")
+    ap.add_argument("--frame-memory-gib", type=float, default=32.0,
+                    help="host memory for raw frames before --frames auto re-renders per batch")
     ap.add_argument("--memory", default="none", choices=("none", "short_long", "topological", "combined"),
                     help="navigator memory variant (issue 7): MGDM short-term memory (+ the long-term bank "
                          "at evaluation, experiments.evaluate --bank), the topological graph, or both")
@@ -85,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     out = train(cfg, args.data, args.out, iterations=args.iterations,
                 batch_size=args.batch_size, val_every=args.val_every, ckpt_every=args.ckpt_every,
                 seed=args.seed, progress=not args.no_progress, optim_cfg=ocfg,
-                t_max=args.t_max, split=args.split, render_batch=args.render_batch)
+                t_max=args.t_max, split=args.split, render_batch=args.render_batch,
+                frames=args.frames, frame_memory_gib=args.frame_memory_gib)
     v = out["val"]
     print(f"val loss {v['loss']:.4f} accuracy {v['accuracy']:.3f} -> {args.out}")
     return 0

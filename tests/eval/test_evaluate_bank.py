@@ -34,7 +34,8 @@ def test_chunked_bank_equals_bank_from_episodes(data):
     sub = dataclasses.replace(ds, episodes=ds.episodes[:5])
     t_max = max(shard_data.fed_rows(e) for e in sub.episodes)
     arr = shard_data.encode_native(sub, tok, ncfg.vision, ncfg.language.max_len, 3, t_max)
-    ref = navigator.bank_from_episodes(params, arr.rgb, arr.depth, arr.actions, arr.valid, ncfg, 64)
+    b = arr.batch(np.arange(len(arr)))
+    ref = navigator.bank_from_episodes(params, b["rgb"], b["depth"], arr.actions, arr.valid, ncfg, 64)
     steps = int(arr.valid.sum())
     assert info["episodes"] == 5 and info["steps"] == steps and info["kept"] == min(steps, 64) > 0
     assert any("records no training houses" in n for n in info["notes"])

@@ -83,8 +83,35 @@ def test_long_instruction_truncated_with_warning_count(tok):
     assert arr.num_truncated == 2
     assert arr.ids.shape == (3, 80) and arr.lang_mask[0].all() and arr.lang_mask[1].sum() == 4
     assert arr.ids[0, -1] == tok.sep_id and arr.ids[0, 0] == tok.cls_id
-    assert arr.valid.sum(1).tolist() == [2, 3, 2] and arr.rgb.shape[:2] == (3, 3)
+    assert arr.valid.sum(1).tolist() == [2, 3, 2] and arr.t_max == 3 and len(arr.frames) == 7
     assert arr.take([1]).ids.shape == (1, 80)
+
+
+def test_batches_hold_raw_rows_and_preprocess_like_the_evaluator(tok):
+    """Frames are kept raw and unpadded (7 bytes a pixel); a batch pads them to [B, T] and
+    preprocesses each real step exactly as one frame at a time would be, zeros elsewhere."""
+    vc = vision_preset("small")
+    eps = [_episode("/d/ep_0", "go", t=2), _episode("/d/ep_1", "turn left", t=3), _episode("/d/ep_2", "go")]
+    eps[2] = Go2Episode("/d/ep_2", "go", eps[2].actions, eps[2].rgbs[::-1].copy(), eps[2].depths[::-1] + 1.0)
+    arr = data_mod.encode_episodes(eps, tok, vc, max_len=80)
+    assert arr.row_start.tolist() == [0, 2, 5] and arr.frames.nbytes == 7 * 16 * 16 * 7
+    raw = arr.raw_batch([2, 1])
+    assert raw["rgb_raw"].shape == (2, 3, 16, 16, 3) and raw["rgb_raw"].dtype == np.uint8
+    np.testing.assert_array_equal(raw["rgb_raw"][0, :2], eps[2].rgbs)
+    np.testing.assert_array_equal(raw["depth_raw"][1], eps[1].depths)
+    assert not raw["rgb_raw"][0, 2].any() and not raw["depth_raw"][0, 2].any()
+    b = arr.batch([2, 1])
+    one = data_mod.preprocess_fn(vc)
+    for k, (i, n) in enumerate(((2, 2), (1, 3))):
+        r, d = one(eps[i].rgbs[:n], eps[i].depths[:n])
+        np.testing.assert_array_equal(b["rgb"][k, :n], np.asarray(r))
+        np.testing.assert_array_equal(b["depth"][k, :n], np.asarray(d))
+    assert b["rgb"].shape == (2, 3, vc.image_height, vc.image_width, 3)
+    assert not b["rgb"][0, 2].any() and not b["depth"][0, 2].any(), "padding is not zero"
+    assert b["actions"].tolist() == [[0, 1, 0], [0, 1, 2]] and b["valid"].sum(1).tolist() == [2, 3]
+    sub = arr.take([2])
+    assert sub.frames is arr.frames
+    np.testing.assert_array_equal(sub.batch([0])["rgb"][0], b["rgb"][0])
 
 
 def test_empty_instruction_names_the_episode(tok):

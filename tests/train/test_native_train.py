@@ -161,6 +161,36 @@ def test_fed_frames_and_labels_align(native, runs):
     assert checked >= 8
 
 
+def test_rerendered_batches_equal_held_frames(native, runs):
+    """--frames rerender (each batch rendered when drawn, no frames held) gives the batches of
+    --frames memory bit for bit; auto re-renders when the raw frames exceed the budget; the run
+    config records which source was used."""
+    from vln_jax.model.tokenizer import Tokenizer
+
+    ds = SD.load_native(native)
+    tok = Tokenizer.from_vocab(ds.vocab_path)
+    vc = runs["full"]["config"].vision
+    enc = lambda **k: SD.encode_native(ds, tok, vc, CFG.language.max_len, 3, render_batch=16, **k)  # noqa: E731
+    held, lazy = enc(frames="memory"), enc(frames="rerender")
+    assert isinstance(held.frames, data_mod.FrameRows) and isinstance(lazy.frames, SD.RerenderRows)
+    rows = sum(LENGTHS)
+    assert len(held.frames) == len(lazy.frames) == rows and held.frames.nbytes == rows * 16 * 16 * 7
+    assert lazy.frames.nbytes < rows * 16 * 16  # poses only
+    idx = [4, 1, 5]
+    a, b = held.raw_batch(idx), lazy.raw_batch(idx)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert isinstance(enc(frame_memory_gib=rows * 16 * 16 * 7 / 2**30 * 0.99).frames, SD.RerenderRows)
+    assert isinstance(enc(frame_memory_gib=rows * 16 * 16 * 7 / 2**30 * 1.01).frames, data_mod.FrameRows)
+    with pytest.raises(ValueError, match=r"frames='disk': must be one of \['auto', 'memory', 'rerender'\]"):
+        enc(frames="disk")
+    with pytest.raises(ValueError, match="frame_memory_gib=0: must be > 0"):
+        enc(frame_memory_gib=0)
+    with open(os.path.join(runs["full_dir"], "config.json")) as f:
+        assert json.load(f)["train"]["frames"] == {"source": "memory", "rows": rows,
+                                                   "host_bytes": rows * 16 * 16 * 7}
+
+
 def test_depth_statistics_saved_and_used_by_evaluation(native, runs):
     eps, _ = S.load_dataset(native, images=False)
     frames = _frames(eps)

@@ -81,7 +81,8 @@ def bank_from_dataset(params: Any, ncfg: NavigatorConfig, tok: Tokenizer, data_d
         sub = dataclasses.replace(ds, episodes=eps[i:i + chunk])
         arr = shard_data.encode_native(sub, tok, ncfg.vision, ncfg.language.max_len, ncfg.num_actions,
                                        t_max, render_batch=render_batch)
-        feats.append(navigator.episode_features(params, arr.rgb, arr.depth, ncfg))  # [chunk, T, H]
+        b = arr.batch(np.arange(len(arr)))  # rgb [chunk, T, h, w, 3], depth [chunk, T, dh, dw, 1]
+        feats.append(navigator.episode_features(params, b["rgb"], b["depth"], ncfg))  # [chunk, T, H]
         acts.append(arr.actions)
         valid.append(arr.valid)
     f = np.concatenate(feats)  # [E, T, H]

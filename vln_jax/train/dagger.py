@@ -418,16 +418,31 @@ def buffer_sample(buf: Buffer, key: jax.Array, n: int) -> dict[str, jax.Array]:
     return out
 
 
-def buffer_from_arrays(arrays: Any, frame_dtype: str = "float32") -> Buffer:
+def buffer_from_arrays(arrays: Any, frame_dtype: str = "float32", chunk: int = 64) -> Buffer:
     """A full buffer holding stored expert episodes: ``arrays`` is a
-    ``vln_jax.train.data.EpisodeArrays`` or a dict with :data:`TRAIN_KEYS` ([N, ...] numpy)."""
-    src = {k: getattr(arrays, k) for k in TRAIN_KEYS} if not isinstance(arrays, Mapping) else arrays
-    missing = [k for k in TRAIN_KEYS if k not in src]
-    if missing:
-        raise ValueError(f"buffer_from_arrays: missing {missing} (need {list(TRAIN_KEYS)})")
-    n = int(np.shape(src["ids"])[0])
+    ``vln_jax.train.data.EpisodeArrays`` (preprocessed ``chunk`` episodes at a time straight
+    into the buffer's ``frame_dtype``, so no float32 copy of the whole set is held) or a dict
+    with :data:`TRAIN_KEYS` ([N, ...] numpy)."""
+    if isinstance(arrays, Mapping):
+        src = arrays
+        missing = [k for k in TRAIN_KEYS if k not in src]
+        if missing:
+            raise ValueError(f"buffer_from_arrays: missing {missing} (need {list(TRAIN_KEYS)})")
+        n = int(np.shape(src["ids"])[0])
+    else:
+        n = len(arrays)
+        src = None
     if n < 1:
         raise ValueError("buffer_from_arrays: no episodes")
+    if src is None:
+        host: dict[str, np.ndarray] = {}
+        for a in range(0, n, chunk):
+            b = arrays.batch(np.arange(a, min(a + chunk, n)))
+            for k in TRAIN_KEYS:
+                if k not in host:
+                    host[k] = np.empty((n,) + b[k].shape[1:], _store_dtype(k, b[k].dtype, frame_dtype))
+                host[k][a:a + len(b[k])] = b[k]
+        src = host
     data = {k: jnp.asarray(np.asarray(src[k])).astype(_store_dtype(k, np.asarray(src[k]).dtype, frame_dtype))
             for k in TRAIN_KEYS}
     data["valid"] = data["valid"].astype(bool)

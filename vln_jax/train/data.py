@@ -1,13 +1,19 @@
-"""Go2-Matterport episodes -> padded, preprocessed arrays for teacher-forced navigator training.
+"""Go2-Matterport episodes -> padded labels and raw frames for teacher-forced navigator training.
 
 Per episode ``i`` of a :class:`EpisodeArrays`:
 
 - ``ids[i]`` [L] int32, ``lang_mask[i]`` [L] bool: the tokenised instruction (L = max_len).
-- ``rgb[i]`` [T_max, h, w, 3] float32: ``resnet.preprocess`` (ImageNet-normalised, resized).
-- ``depth[i]`` [T_max, h, w, 1] float32: ``depth_cnn.preprocess_depth`` with the vision
-  config's depth_mean / depth_std / depth_fill.
 - ``actions[i]`` [T_max] int32: "Move forward"=0, "Turn left"=1, "Turn right"=2; 0 at padding.
 - ``valid[i]`` [T_max] bool: True at the episode's real steps.
+- its frames: raw (uint8 RGB, float32 depth in metres), unpadded, in a frame source
+  (:class:`FrameRows` in memory, or re-rendered on demand for native datasets too large for
+  it). A batch is padded to ``[B, T_max]`` raw and preprocessed on the device by
+  :func:`prepare_batch`: ``rgb`` [B, T, h, w, 3] float32 ``resnet.preprocess`` (ImageNet-
+  normalised, resized), ``depth`` [B, T, dh, dw, 1] float32 ``depth_cnn.preprocess_depth``
+  with the vision config's depth_mean / depth_std / depth_fill. Holding every episode
+  preprocessed and padded took 16 bytes per pixel for every one of ``N * T_max`` slots (869
+  native episodes with T_max = 148 at 224x224: 103 GB, which a 128 GB host could not hold);
+  raw rows take 7 bytes per pixel of the real steps only (12.8 GB for the same data).
 
 Padded frames are zeros (the navigator is causal, the loss masks them). Episodes longer than
 ``t_max`` keep their first ``t_max`` steps. Instructions longer than ``max_len`` tokens are
@@ -33,13 +39,16 @@ last incomplete batch of an epoch is dropped) and is resumable from ``(epoch, po
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from vln_jax.data.go2_matterport import ACTION_STRINGS, Go2Episode
@@ -50,55 +59,141 @@ from vln_jax.model.vision_config import VisionConfig
 ACTION_IDS: dict[str, int] = {a: i for i, a in enumerate(ACTION_STRINGS)}  # forward 0, left 1, right 2
 
 
+class FrameRows:
+    """Raw frames held in memory, packed row after row (no padding): the frame source of
+    :class:`EpisodeArrays` when every fed observation fits in host memory.
+
+    Raw is 4 bytes (uint8 RGB) + 4 bytes (float32 depth) per pixel per frame, against 16 for
+    the preprocessed float32 pair, and unpadded rows hold only the real steps, so a dataset
+    takes ``rows * H * W * 7`` bytes here instead of ``N * T_max * h * w * 16``."""
+
+    def __init__(self, rgb: np.ndarray, depth: np.ndarray):
+        rgb, depth = np.asarray(rgb), np.asarray(depth)
+        if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[-1] != 3:
+            raise ValueError(f"FrameRows: rgb must be uint8 [R, H, W, 3], got {rgb.dtype} {rgb.shape}")
+        if depth.shape != rgb.shape[:3]:
+            raise ValueError(f"FrameRows: depth must be [R, H, W] = {rgb.shape[:3]}, got {depth.shape}")
+        self.rgb = rgb  # [R, H, W, 3] uint8
+        self.depth = depth.astype(np.float32, copy=False)  # [R, H, W] float32 metres
+
+    def __len__(self) -> int:
+        return int(self.rgb.shape[0])
+
+    @property
+    def frame_hw(self) -> tuple[int, int]:
+        return int(self.rgb.shape[1]), int(self.rgb.shape[2])
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.rgb.nbytes + self.depth.nbytes)
+
+    def gather(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """rows [R'] -> (rgb [R', H, W, 3] uint8, depth [R', H, W] float32)."""
+        return self.rgb[rows], self.depth[rows]
+
+
 @dataclass(frozen=True)
 class EpisodeArrays:
+    """Padded tokens / labels of N episodes and a frame source for their fed observations.
+
+    Frames stay raw until a batch is drawn: episode ``i``'s observation ``t`` (``t <
+    valid[i].sum()``) is row ``row_start[i] + t`` of ``frames``, a :class:`FrameRows` (in
+    memory) or ``vln_jax.train.shard_data.RerenderRows`` (rendered on demand), both with
+    ``gather(rows) -> (rgb uint8, depth float32)``. :meth:`raw_batch` pads the raw frames to
+    ``[B, T, H, W]``; :func:`prepare_batch` (jitted, on the device) turns them into the
+    navigator's inputs; :meth:`batch` does both and returns numpy."""
+
     ids: np.ndarray  # [N, L] int32
     lang_mask: np.ndarray  # [N, L] bool
-    rgb: np.ndarray  # [N, T, h, w, 3] float32
-    depth: np.ndarray  # [N, T, h, w, 1] float32
     actions: np.ndarray  # [N, T] int32
-    valid: np.ndarray  # [N, T] bool
+    valid: np.ndarray  # [N, T] bool (a prefix of each row)
+    row_start: np.ndarray  # [N] int64, first frame row of each episode
+    frames: Any  # FrameRows | shard_data.RerenderRows
+    vision: VisionConfig
     num_truncated: int = 0  # instructions cut to max_len tokens when encoding (not per take)
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
 
+    @property
+    def t_max(self) -> int:
+        return int(self.actions.shape[1])
+
     def take(self, idx: Sequence[int] | np.ndarray) -> EpisodeArrays:
+        """The episodes ``idx``, sharing this frame source (no frame is copied)."""
         idx = np.asarray(idx, dtype=np.int64)
-        return EpisodeArrays(*(getattr(self, f)[idx] for f in _FIELDS))
+        return EpisodeArrays(self.ids[idx], self.lang_mask[idx], self.actions[idx], self.valid[idx],
+                             self.row_start[idx], self.frames, self.vision, self.num_truncated)
+
+    def raw_batch(self, idx: Sequence[int] | np.ndarray) -> dict[str, np.ndarray]:
+        """Episodes ``idx`` [B] -> ids [B, L], lang_mask [B, L], actions [B, T], valid [B, T],
+        rgb_raw [B, T, H, W, 3] uint8 and depth_raw [B, T, H, W] float32 metres (zeros past
+        each episode's last fed step)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        valid = self.valid[idx]  # [B, T]
+        b, t = valid.shape
+        lens = valid.sum(axis=1)  # [B]
+        rows = np.concatenate([self.row_start[i] + np.arange(n) for i, n in zip(idx, lens)])  # [R]
+        slots = np.concatenate([k * t + np.arange(n) for k, n in enumerate(lens)])  # [R] in B*T
+        h, w = self.frames.frame_hw
+        rgb = np.zeros((b * t, h, w, 3), np.uint8)
+        depth = np.zeros((b * t, h, w), np.float32)
+        if len(rows):
+            rgb[slots], depth[slots] = self.frames.gather(rows)
+        return {"ids": self.ids[idx], "lang_mask": self.lang_mask[idx], "actions": self.actions[idx],
+                "valid": valid, "rgb_raw": rgb.reshape(b, t, h, w, 3), "depth_raw": depth.reshape(b, t, h, w)}
 
     def batch(self, idx: Sequence[int] | np.ndarray) -> dict[str, np.ndarray]:
-        return {f: getattr(self, f)[np.asarray(idx, dtype=np.int64)] for f in _FIELDS}
+        """Episodes ``idx`` -> the navigator's inputs (numpy): ids, lang_mask, rgb [B, T, h, w,
+        3] float32, depth [B, T, dh, dw, 1] float32 (zeros at padding), actions, valid."""
+        return jax.device_get(prepare_batch(self.raw_batch(idx), self.vision))
 
 
-_FIELDS = ("ids", "lang_mask", "rgb", "depth", "actions", "valid")
+def _preprocess_frames(rgbs: jax.Array, depths: jax.Array, vc: VisionConfig) -> tuple[jax.Array, jax.Array]:
+    """rgbs [N, H, W, 3] uint8, depths [N, H, W] metres -> (rgb [N, h, w, 3], depth [N, dh,
+    dw, 1]) float32, preprocessed as the navigator's inputs (as the evaluator does)."""
+    rgb_hw = (vc.image_height, vc.image_width)
+    d_hw = (vc.depth_height, vc.depth_width)
+    r = jax.vmap(lambda x: resnet.preprocess(x, vc.rgb_mean, vc.rgb_std, rgb_hw))(rgbs)
+    d = jax.vmap(lambda x: depth_cnn.preprocess_depth(x, vc.depth_mean, vc.depth_std, vc.depth_fill, d_hw))(depths)
+    return r, d
+
+
+@functools.partial(jax.jit, static_argnames=("vision",))
+def prepare_batch(raw: dict[str, jax.Array], vision: VisionConfig) -> dict[str, jax.Array]:
+    """A :meth:`EpisodeArrays.raw_batch` -> the training layout (ids, lang_mask, rgb [B, T, h,
+    w, 3], depth [B, T, dh, dw, 1], actions, valid); padded steps' frames are zeros. Runs where
+    its inputs live (sharded over the data axis in the loop)."""
+    valid = raw["valid"]  # [B, T]
+    b, t = valid.shape
+    h, w = raw["rgb_raw"].shape[2:4]
+    r, d = _preprocess_frames(raw["rgb_raw"].reshape(b * t, h, w, 3), raw["depth_raw"].reshape(b * t, h, w), vision)
+    keep = valid.reshape(b * t)[:, None, None, None]
+    r = jnp.where(keep, r, 0.0).reshape((b, t) + r.shape[1:])
+    d = jnp.where(keep, d, 0.0).reshape((b, t) + d.shape[1:])
+    return {"ids": raw["ids"], "lang_mask": raw["lang_mask"], "rgb": r, "depth": d,
+            "actions": raw["actions"], "valid": valid}
 
 
 def preprocess_fn(vc: VisionConfig):
     """Jitted ``(rgbs [N, H, W, 3] uint8, depths [N, H, W] metres) -> (rgb [N, h, w, 3],
     depth [N, dh, dw, 1])`` float32, preprocessed as the navigator's inputs with ``vc``."""
-    rgb_hw = (vc.image_height, vc.image_width)
-    d_hw = (vc.depth_height, vc.depth_width)
-
-    @jax.jit
-    def f(rgbs, depths):  # [T, H, W, 3] uint8, [T, H, W] float32
-        r = jax.vmap(lambda x: resnet.preprocess(x, vc.rgb_mean, vc.rgb_std, rgb_hw))(rgbs)
-        d = jax.vmap(lambda x: depth_cnn.preprocess_depth(
-            x, vc.depth_mean, vc.depth_std, vc.depth_fill, d_hw))(depths)
-        return r, d
-
-    return f
+    return jax.jit(functools.partial(_preprocess_frames, vc=vc))
 
 
-
-def padded_arrays(n: int, t_max: int, max_len: int, vision: VisionConfig) -> tuple[np.ndarray, ...]:
-    """Zeroed (ids [n, max_len] int32, lang_mask [n, max_len] bool, rgb [n, t_max, h, w, 3] f32,
-    depth [n, t_max, dh, dw, 1] f32, actions [n, t_max] int32, valid [n, t_max] bool): the
-    fields of :class:`EpisodeArrays`, filled episode by episode by the encoders."""
-    h, w, dh, dw = vision.image_height, vision.image_width, vision.depth_height, vision.depth_width
+def padded_labels(n: int, t_max: int, max_len: int) -> tuple[np.ndarray, ...]:
+    """Zeroed (ids [n, max_len] int32, lang_mask [n, max_len] bool, actions [n, t_max] int32,
+    valid [n, t_max] bool): the label fields of :class:`EpisodeArrays`, filled by the encoders."""
     return (np.zeros((n, max_len), np.int32), np.zeros((n, max_len), bool),
-            np.zeros((n, t_max, h, w, 3), np.float32), np.zeros((n, t_max, dh, dw, 1), np.float32),
             np.zeros((n, t_max), np.int32), np.zeros((n, t_max), bool))
+
+
+def row_starts(valid: np.ndarray) -> np.ndarray:
+    """valid [N, T] bool (prefixes) -> [N] int64 first row of each episode when the fed
+    observations are packed row after row."""
+    lens = np.asarray(valid, bool).sum(axis=1).astype(np.int64)
+    return np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+
 
 def encode_episodes(
     episodes: Sequence[Go2Episode],
@@ -107,14 +202,19 @@ def encode_episodes(
     max_len: int,
     t_max: int | None = None,
 ) -> EpisodeArrays:
-    """Tokenise, preprocess and pad ``episodes`` to ``t_max`` steps (default: the longest)."""
+    """Tokenise and pad ``episodes`` to ``t_max`` steps (default: the longest); their raw
+    frames (first ``t_max`` of each) are packed into a :class:`FrameRows`."""
     if not episodes:
         raise ValueError("encode_episodes: no episodes")
     t_max = max(len(e.actions) for e in episodes) if t_max is None else int(t_max)
     n = len(episodes)
-    ids, lmask, rgb, depth, actions, valid = padded_arrays(n, t_max, max_len, vision)
-    frames = preprocess_fn(vision)
+    ids, lmask, actions, valid = padded_labels(n, t_max, max_len)
+    shapes = {np.shape(ep.rgbs)[1:3] for ep in episodes}
+    if len(shapes) > 1:
+        raise ValueError(f"encode_episodes: episodes have frames of different sizes {sorted(shapes)}; "
+                         f"one dataset must have one camera resolution")
     n_trunc = 0
+    rgbs, depths = [], []
     for i, ep in enumerate(episodes):
         try:
             enc = tokenizer.encode(ep.instruction, max_len=max_len)
@@ -123,8 +223,8 @@ def encode_episodes(
         n_trunc += int(enc.truncated)
         ids[i], lmask[i] = enc.ids, enc.mask
         t = min(len(ep.actions), t_max)
-        r, d = frames(np.asarray(ep.rgbs[:t]), np.asarray(ep.depths[:t], np.float32))
-        rgb[i, :t], depth[i, :t] = np.asarray(r), np.asarray(d)
+        rgbs.append(np.asarray(ep.rgbs[:t], np.uint8))
+        depths.append(np.asarray(ep.depths[:t], np.float32))
         actions[i, :t] = [ACTION_IDS[a] for a in ep.actions[:t]]
         valid[i, :t] = True
     if n_trunc:
@@ -133,7 +233,8 @@ def encode_episodes(
             f"truncated to max_len={max_len} tokens (their endings are lost)",
             stacklevel=2,
         )
-    return EpisodeArrays(ids, lmask, rgb, depth, actions, valid, n_trunc)
+    frames = FrameRows(np.concatenate(rgbs), np.concatenate(depths))
+    return EpisodeArrays(ids, lmask, actions, valid, row_starts(valid), frames, vision, n_trunc)
 
 
 SCENE_FILES = ("scene.txt", "meta.json", "episode.json")

@@ -110,11 +110,11 @@ def evaluate(params, arrays: data_mod.EpisodeArrays, batch_size: int, cfg: Navig
     ce, nv, nc, conf = 0.0, 0, 0, np.zeros((a, a), np.int64)
     rows = slice(None) if mesh is None else parallel.local_slice(batch_size, mesh)
     for idx, real in data_mod.eval_batches(len(arrays), batch_size):
-        b = arrays.batch(idx[rows])
+        b = arrays.raw_batch(idx[rows])
         b["valid"] = b["valid"] & real[rows, None]  # padding episodes count nowhere
         if mesh is not None:
             b = parallel.shard_batch(b, mesh)
-        o = jax.device_get(eval_step(params, b, cfg))
+        o = jax.device_get(eval_step(params, data_mod.prepare_batch(b, cfg.vision), cfg))
         ce += float(o["ce_sum"])
         nv += int(o["n_valid"])
         nc += int(o["n_correct"])
@@ -339,13 +339,18 @@ def train(
     val_fraction: float = 0.2,
     devices: list[Any] | None = None,
     render_batch: int = 256,
+    frames: str = "auto",
+    frame_memory_gib: float = 32.0,
 ) -> dict[str, Any]:
     """Train (or resume) a navigator run in ``out_dir``; see the module docstring.
 
     ``data_dir``: a native shard dataset (``manifest.json``) or Go2-Matterport episode folders.
     ``split``: "episode" (80/20 by episode) or "house" (unseen houses). ``devices``: the data
     mesh (default every device of every process); ``batch_size`` is the global batch and must
-    be divisible by their number. ``render_batch``: cameras per re-render call (native data)."""
+    be divisible by their number. ``render_batch``: cameras per re-render call (native data).
+    ``frames`` / ``frame_memory_gib`` (native data): hold the raw frames in host memory, or
+    re-render each batch's frames when drawn (``shard_data.encode_native``); "auto" holds them
+    when they fit in ``frame_memory_gib`` GiB. Both give the same frames."""
     ocfg = OptimConfig() if optim_cfg is None else optim_cfg
     if split not in SPLITS:
         raise ValueError(f"split={split!r}: accepted values are {list(SPLITS)}")
@@ -411,10 +416,17 @@ def train(
                          f"{cfg.language.vocab_size} of the navigator config")
     if native:
         arrays = shard_data.encode_native(ds, tok, cfg.vision, cfg.language.max_len, cfg.num_actions,
-                                          t_max, render_batch=render_batch)
+                                          t_max, render_batch=render_batch, frames=frames,
+                                          frame_memory_gib=frame_memory_gib)
     else:
         arrays = data_mod.encode_episodes(episodes, tok, cfg.vision, cfg.language.max_len, t_max)
     tr_arr, va_arr = arrays.take(train_idx), arrays.take(val_idx)
+    src = arrays.frames
+    info["frames"] = {"source": "memory" if isinstance(src, data_mod.FrameRows) else "rerender",
+                      "rows": len(src), "host_bytes": src.nbytes}
+    if lead:
+        print(f"frames: {len(src):,} fed observations, {info['frames']['source']} "
+              f"({src.nbytes / 2**30:.2f} GiB held)")
     names = (list(ACTION_STRINGS) + ["Stop"])[:cfg.num_actions]
     counts = {"train": data_mod.action_counts(tr_arr.actions, tr_arr.valid, cfg.num_actions),
               "val": data_mod.action_counts(va_arr.actions, va_arr.valid, cfg.num_actions)}
@@ -425,7 +437,7 @@ def train(
         "vocab": vocab_fingerprint(tok),
         "train": {"data_dir": os.path.abspath(data_dir), "iterations": iterations,
                   "batch_size": batch_size, "val_every": val_every, "ckpt_every": ckpt_every,
-                  "seed": seed, "t_max": int(arrays.rgb.shape[1]), "split": split,
+                  "seed": seed, "t_max": arrays.t_max, "split": split,
                   "val_fraction": val_fraction, "n_train": len(tr_arr), "n_val": len(va_arr),
                   "houses_train_val": n_houses, "n_truncated_instructions": arrays.num_truncated,
                   "devices": mesh.size, "processes": jax.process_count(), **info},
@@ -476,7 +488,8 @@ def train(
     with open(log_path if lead else os.devnull, "a") as logf:
         for it in range(start + 1, iterations + 1):
             t0 = time.perf_counter()
-            b = parallel.shard_batch(tr_arr.batch(batcher.next()[rows]), mesh)
+            b = parallel.shard_batch(tr_arr.raw_batch(batcher.next()[rows]), mesh)
+            b = data_mod.prepare_batch(b, cfg.vision)  # raw frames -> inputs, on the device
             params, opt_state, st = train_step(params, opt_state, b, jax.random.fold_in(rng, it),
                                                cfg, ocfg)
             st = {k: float(v) for k, v in jax.device_get(st).items()}

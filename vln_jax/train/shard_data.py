@@ -15,10 +15,13 @@ Action ids: env (``vln_jax.nav.expert``) stop 0 / forward 1 / left 2 / right 3; 
 datasets train 3-action navigators, long-horizon ones (with stop) 4-action navigators
 (:func:`check_num_actions`).
 
-Frames are not stored: they are re-rendered on load (``vln_jax.data.rerender``) from the house
-seed and the stored camera pose at the dataset's own camera / scene / geodesic config (so they
-are bit-identical to the frames the generator saw), then preprocessed exactly as the evaluator
-does (``resnet.preprocess`` / ``depth_cnn.preprocess_depth`` at the navigator's input size).
+Frames are not stored: they are re-rendered (``vln_jax.data.rerender``) from the house seed and
+the stored camera pose at the dataset's own camera / scene / geodesic config (so they are
+bit-identical to the frames the generator saw), either all on load into host memory (raw, 7
+bytes per pixel) or per batch when drawn (:class:`RerenderRows`, for datasets larger than
+``frame_memory_gib``), then preprocessed on the device exactly as the evaluator does
+(``resnet.preprocess`` / ``depth_cnn.preprocess_depth`` at the navigator's input size,
+``vln_jax.train.data.prepare_batch``).
 
 Tokens come from the shards (row 0 of ``tokens`` / ``token_mask``, the whole instruction) and
 so use the dataset's ``vocab.txt``; when the navigator's ``max_len`` differs from the dataset's,
@@ -184,6 +187,59 @@ def episode_tokens(ep: S.Episode, tok: Tokenizer, max_len: int) -> tuple[np.ndar
     return enc.ids, enc.mask, bool(enc.truncated)
 
 
+class RerenderRows:
+    """Frames of the fed observations of native episodes, rendered on demand from each
+    episode's house seed and stored camera poses (``vln_jax.data.rerender``): the frame source
+    of an :class:`~vln_jax.train.data.EpisodeArrays` too large for host memory. Row
+    ``row_start[i] + t`` is episode ``i``'s observation ``t``. Every house of the episodes is
+    stacked on the device once; each :meth:`gather` renders its rows in batches of ``batch``
+    cameras (one compile for all). The frames are the ones the generator saw, bit for bit."""
+
+    def __init__(self, episodes: Sequence[S.Episode], fed: Sequence[int], scene, geo, cam,
+                 batch: int = 256, houses=None):  # noqa: ANN001
+        import jax
+        import jax.numpy as jnp
+
+        from vln_jax.data.rerender import HouseCache
+        from vln_jax.world.scene_arrays import stack
+
+        houses = houses or HouseCache(scene, geo)
+        seeds = sorted({int(e.fields["house_seed"]) for e in episodes})
+        where = {s: i for i, s in enumerate(seeds)}
+        self.scenes = jax.tree.map(jnp.asarray, stack([houses.arrays(s) for s in seeds]))
+        self.house = np.concatenate(  # [R] int32 index into scenes
+            [np.full(t, where[int(e.fields["house_seed"])], np.int32) for e, t in zip(episodes, fed)])
+        self.pos = np.concatenate([e.steps["camera_pos"][:t] for e, t in zip(episodes, fed)]).astype(np.float32)
+        self.quat = np.concatenate([e.steps["camera_quat"][:t] for e, t in zip(episodes, fed)]).astype(np.float32)
+        self.cam, self.batch = cam, int(batch)
+
+    def __len__(self) -> int:
+        return int(self.house.shape[0])
+
+    @property
+    def frame_hw(self) -> tuple[int, int]:
+        return int(self.cam.height), int(self.cam.width)
+
+    @property
+    def nbytes(self) -> int:  # host bytes held (poses only; frames are rendered per call)
+        return int(self.house.nbytes + self.pos.nbytes + self.quat.nbytes)
+
+    def row_bytes(self) -> int:
+        """Bytes of one raw frame (uint8 RGB + float32 depth) held in memory."""
+        h, w = self.frame_hw
+        return h * w * (3 + 4)
+
+    def gather(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """rows [R'] -> (rgb [R', H, W, 3] uint8, depth [R', H, W] float32), rendered now."""
+        from vln_jax.data.rerender import render_poses
+
+        fr = render_poses(self.scenes, self.house[rows], self.pos[rows], self.quat[rows], self.cam, self.batch)
+        return fr["rgb"], fr["depth"]
+
+
+FRAME_MODES = ("auto", "memory", "rerender")
+
+
 def encode_native(
     ds: NativeDataset,
     tokenizer: Tokenizer,
@@ -193,20 +249,25 @@ def encode_native(
     t_max: int | None = None,
     render_batch: int = 256,
     rows_per_group: int = 8192,
+    frames: str = "auto",
+    frame_memory_gib: float = 32.0,
 ) -> data_mod.EpisodeArrays:
-    """Every episode of ``ds`` -> padded, preprocessed arrays (see the module docstring).
+    """Every episode of ``ds`` -> padded tokens / labels and a frame source (module docstring).
 
-    Frames are re-rendered in batches of ``render_batch`` cameras (one compile), ``rows_per_group``
-    observations at a time (bounds the raw frames held at once), and preprocessed with
-    ``vision`` (its depth_mean / depth_std)."""
-    import jax
-
-    from vln_jax.data.rerender import HouseCache, rerender
-
+    ``frames``: ``"memory"`` re-renders every fed observation now (``render_batch`` cameras per
+    call, ``rows_per_group`` rows at a time) and holds them raw in a
+    :class:`~vln_jax.train.data.FrameRows` (7 bytes per pixel); ``"rerender"`` keeps only the
+    poses and renders each batch's frames when it is drawn (:class:`RerenderRows`; no host
+    memory for frames, one render per batch); ``"auto"`` picks memory when the raw frames fit
+    in ``frame_memory_gib`` GiB, else rerender."""
+    if frames not in FRAME_MODES:
+        raise ValueError(f"frames={frames!r}: must be one of {list(FRAME_MODES)}")
+    if not frame_memory_gib > 0:
+        raise ValueError(f"frame_memory_gib={frame_memory_gib}: must be > 0")
     eps = ds.episodes
     t_max = max(e.num_actions for e in eps) if t_max is None else int(t_max)
     n = len(eps)
-    ids, lmask, rgb, depth, actions, valid = data_mod.padded_arrays(n, t_max, max_len, vision)
+    ids, lmask, actions, valid = data_mod.padded_labels(n, t_max, max_len)
     n_trunc = 0
     for i, e in enumerate(eps):
         where = f"episode {e.index} ({e.shard})"
@@ -217,41 +278,20 @@ def encode_native(
         valid[i, :t] = True
 
     cfg = ds.config
-    houses = HouseCache(cfg.scene, cfg.nav.geodesic)
-    prep = data_mod.preprocess_fn(vision)
-    groups: list[list[int]] = [[]]
-    rows = 0
-    for i, e in enumerate(eps):
-        r = fed_rows(e, t_max)
-        if groups[-1] and rows + r > rows_per_group:
-            groups.append([])
-            rows = 0
-        groups[-1].append(i)
-        rows += r
-    for g in groups:
-        frames = rerender([eps[i] for i in g], cfg.scene, cfg.nav.geodesic, cfg.nav.camera,
-                          batch=render_batch, houses=houses)
-        ts = [fed_rows(eps[i], t_max) for i in g]
-        raw_rgb = np.concatenate([f["rgb"][:t] for f, t in zip(frames, ts)])  # [R, H, W, 3] uint8
-        raw_d = np.concatenate([f["depth"][:t] for f, t in zip(frames, ts)])  # [R, H, W] metres
-        del frames
-        if not len(raw_rgb):
-            continue
-        pr, pd = [], []
-        for a in range(0, len(raw_rgb), render_batch):  # fixed batch: one compile
-            sl = np.arange(a, min(a + render_batch, len(raw_rgb)))
-            pad = np.concatenate([sl, np.full(render_batch - len(sl), sl[-1])])
-            r_, d_ = jax.device_get(prep(raw_rgb[pad], raw_d[pad]))
-            pr.append(np.asarray(r_)[: len(sl)])
-            pd.append(np.asarray(d_)[: len(sl)])
-        pr, pd = np.concatenate(pr), np.concatenate(pd)
-        a = 0
-        for i, t in zip(g, ts):
-            rgb[i, :t], depth[i, :t] = pr[a:a + t], pd[a:a + t]
-            a += t
+    fed = [fed_rows(e, t_max) for e in eps]
+    source = RerenderRows(eps, fed, cfg.scene, cfg.nav.geodesic, cfg.nav.camera, render_batch)
+    need = len(source) * source.row_bytes()
+    if frames == "memory" or (frames == "auto" and need <= frame_memory_gib * 2**30):
+        h, w = source.frame_hw
+        rgb = np.empty((len(source), h, w, 3), np.uint8)  # [R, H, W, 3]
+        depth = np.empty((len(source), h, w), np.float32)  # [R, H, W] metres
+        for a in range(0, len(source), rows_per_group):
+            rows = np.arange(a, min(a + rows_per_group, len(source)))
+            rgb[rows], depth[rows] = source.gather(rows)
+        source = data_mod.FrameRows(rgb, depth)
     if n_trunc:
         import warnings
 
         warnings.warn(f"{n_trunc} of {n} instructions fill all max_len={max_len} tokens and were "
                       f"truncated (their endings are lost)", stacklevel=2)
-    return data_mod.EpisodeArrays(ids, lmask, rgb, depth, actions, valid, n_trunc)
+    return data_mod.EpisodeArrays(ids, lmask, actions, valid, data_mod.row_starts(valid), source, vision, n_trunc)
