@@ -12,23 +12,33 @@
 # task.max_distance=2.5 for a quick CPU check), WORK [/tmp/repro] where the shards go (not sent back: frames
 # are re-rendered from them). Logs, stats, the training run's plots / config and every
 # evaluation report go under OUT; a summary of the headline numbers is printed at the end.
+# STEPS [gen train eval]: the parts to run; a part that finished (a .done marker in WORK) is
+# skipped, so on a warm machine (WORK survives between calls) a second call goes on where the
+# first stopped: e.g. STEPS="gen train" then STEPS=eval. Only 8 files come back from $OUT, so
+# point OUT outside it and pack it (the whole run: generation 184 s, evaluation ~110 s per agent
+# at 1000 episodes on an H100, session 20):
+#   timeout 540 bash tools/gpu_reproduce.sh /tmp/r869 869; tar czf $OUT/r869.tgz -C /tmp r869
 out=${1:?usage: gpu_reproduce.sh OUT [N] [ITERATIONS]}
 n=${2:-869}
 iters=${3:-300}
 E=${E:-1000} BS=${BS:-16} NAV=${NAV:-paper} WORLD=${WORLD:-paper} GEN_B=${GEN_B:-1024}
 EVAL_B=${EVAL_B:-256} TRAIN_HOUSES=${TRAIN_HOUSES:-64} EVAL_HOUSES=${EVAL_HOUSES:-16}
-AGENTS=${AGENTS:-oracle forward random} WORK=${WORK:-/tmp/repro}
+AGENTS=${AGENTS:-oracle forward random} WORK=${WORK:-/tmp/repro} STEPS=${STEPS:-gen train eval}
 mkdir -p "$out" "$WORK"
 train=$WORK/train_$n unseen=$WORK/unseen_$E run=$WORK/nav_${NAV}_$n
+
+wants() { [[ " $STEPS " == *" $1 "* ]]; }  # wants PART: is PART in STEPS
 
 step() {  # step NAME CMD...: run CMD with its log in OUT/NAME.log; print rc, seconds, log tail
   local name=$1 t0
   shift
+  if [ -e "$WORK/.done_$name" ]; then echo "$name: done in an earlier call"; return 0; fi
   t0=$(date +%s)
   "$@" > "$out/$name.log" 2>&1
   local rc=$?
   echo "$name rc=$rc $(( $(date +%s) - t0 )) s"
   tail -3 "$out/$name.log"
+  [ $rc -eq 0 ] && touch "$WORK/.done_$name"
   return $rc
 }
 
@@ -40,14 +50,19 @@ gen() {  # gen NAME EPISODES DIR SEED HOUSES
   return 0
 }
 
-gen gen_train "$n" "$train" 0 "$TRAIN_HOUSES" || exit 1
-gen gen_unseen "$E" "$unseen" 1 "$EVAL_HOUSES" || exit 1
-step train python -m experiments.train_navigator --data "$train" --out "$run" --preset "$NAV" \
-  --iterations "$iters" --batch-size "$BS" --no-progress
-mkdir -p "$out/train"
-for f in log.jsonl loss.png actions.png confusion.json config.json; do
-  cp "$run/$f" "$out/train/" 2>/dev/null
-done
+if wants gen; then
+  gen gen_train "$n" "$train" 0 "$TRAIN_HOUSES" || exit 1
+  gen gen_unseen "$E" "$unseen" 1 "$EVAL_HOUSES" || exit 1
+fi
+if wants train; then
+  step train python -m experiments.train_navigator --data "$train" --out "$run" --preset "$NAV" \
+    --iterations "$iters" --batch-size "$BS" --no-progress
+  mkdir -p "$out/train"
+  for f in log.jsonl loss.png actions.png confusion.json config.json; do
+    cp "$run/$f" "$out/train/" 2>/dev/null
+  done
+fi
+wants eval || exit 0
 if [ -d "$run/checkpoints" ]; then
   step eval_navigator python -m experiments.evaluate --checkpoint "$run" --data "$unseen" --split unseen \
     --episodes "$E" --batch "$EVAL_B" --out "$out/eval_navigator" --videos 1 --maps 2 --no-progress
