@@ -146,7 +146,7 @@ def build(args: argparse.Namespace, dcfg, log=print):  # noqa: ANN001, ANN201
         log(f"stored expert data: re-rendering {n} episodes")
         arrays = shard_data.encode_native(ds, tok, ncfg.vision, ncfg.language.max_len, ncfg.num_actions,
                                           args.t_max, args.render_batch)
-        supervised = D.buffer_from_arrays(arrays, dcfg.frame_dtype)
+        supervised = arrays  # drawn per supervised step (dagger.supervised_batch), not held on the device
         log(f"stored expert data: {n} episodes x {arrays.t_max} steps, {int(arrays.valid.sum())} valid")
     run_config = {
         "vocab": loop.vocab_fingerprint(tok),

@@ -86,6 +86,37 @@ def test_cli_rejects_bad_values_before_any_work(tmp_path, capsys):
     assert not out.exists(), "nothing written on bad input"
 
 
+def test_supervised_batches_from_stored_arrays_equal_the_device_buffer(tmp_path):
+    """The alternating / two-stage schedules' supervised steps draw from the stored episodes'
+    EpisodeArrays (raw frames, preprocessed per batch) the batch a device buffer of the same
+    episodes gives for the same key, so no device copy of the stored set is needed."""
+    from vln_jax.data.go2_matterport import Go2Episode
+    from vln_jax.model.tokenizer import Tokenizer, train_vocab
+    from vln_jax.model.vision_config import vision_preset
+    from vln_jax.train import data as data_mod
+
+    rng = np.random.default_rng(3)
+    names = ("Move forward", "Turn left", "Turn right")
+    eps = [Go2Episode(f"/d/ep_{i}", f"walk {i} steps", tuple(names[j % 3] for j in range(t)),
+                      rng.integers(0, 256, (t, 16, 16, 3), dtype=np.uint8),
+                      rng.uniform(0.5, 3.0, (t, 16, 16)).astype(np.float32))
+           for i, t in enumerate((3, 1, 4, 2, 4))]
+    tok = Tokenizer.from_vocab(train_vocab([e.instruction for e in eps], 60, str(tmp_path / "vocab.txt")))
+    vc = vision_preset("small")
+    arr = data_mod.encode_episodes(eps, tok, vc, max_len=16)
+    buf = D.buffer_from_arrays(arr)
+    assert int(buf.size) == 5 and buf.data["rgb"].shape == (5, 4, vc.image_height, vc.image_width, 3)
+    for seed in range(3):
+        key = jax.random.key(seed)
+        a, ka = D.supervised_batch(buf, key, 6, vc)
+        b, kb = D.supervised_batch(arr, key, 6, vc)
+        assert sorted(a) == sorted(b) == sorted(D.TRAIN_KEYS)
+        for k in D.TRAIN_KEYS:
+            np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+        np.testing.assert_array_equal(jax.random.key_data(ka), jax.random.key_data(kb))
+    assert np.asarray(a["valid"]).sum() > 0
+
+
 def test_two_stage_needs_pretraining():
     with pytest.raises(ConfigError, match=r"dagger\.pretrain_steps=0"):
         D.DaggerConfig(schedule="two_stage", pretrain_steps=0)

@@ -101,6 +101,7 @@ from vln_jax.model.nn import decay_mask
 from vln_jax.nav import env as nav
 from vln_jax.nav import expert
 from vln_jax.train import checkpoint, optim
+from vln_jax.train import data as data_mod
 from vln_jax.train.config import OptimConfig
 from vln_jax.train.loop import _batch_logits
 from vln_jax.train.losses import masked_cross_entropy
@@ -507,6 +508,26 @@ def train_from_buffer(params, opt_state: optim.OptState, buf: Buffer, key: jax.A
     return params, opt_state, jax.tree.map(lambda *xs: jnp.stack(xs), *stats)
 
 
+_sample_jit = jax.jit(buffer_sample, static_argnames=("n",))
+
+
+def supervised_batch(source: Any, key: jax.Array, batch_size: int,
+                     vision: Any) -> tuple[dict[str, jax.Array], jax.Array]:
+    """A minibatch of stored expert episodes for a supervised step, and its dropout key:
+    ``(batch in TRAIN_KEYS layout, key)``. ``source``: a :class:`Buffer`
+    (:func:`buffer_from_arrays`, every episode on the device) or a
+    ``vln_jax.train.data.EpisodeArrays`` (raw frames on the host or re-rendered per batch,
+    preprocessed on the device per batch: no device memory for the stored set). Both draw the
+    same ``batch_size`` indices uniformly with replacement from ``key``, so they give the same
+    batch for the same episodes."""
+    k_s, k_d = jax.random.split(key)
+    if isinstance(source, Buffer):
+        b = _sample_jit(source, k_s, batch_size)
+        return {k: b[k] for k in TRAIN_KEYS}, k_d
+    idx = np.asarray(jax.random.randint(k_s, (batch_size,), 0, max(len(source), 1)))
+    return data_mod.prepare_batch(source.raw_batch(idx), vision), k_d
+
+
 @functools.partial(jax.jit, static_argnames=("ncfg", "rows"))
 def buffer_eval(params, buf: Buffer, ncfg: NavigatorConfig, rows: int) -> dict[str, jax.Array]:  # noqa: ANN001
     """Deterministic teacher-forced pass over the first ``rows`` rows of ``buf``: masked CE /
@@ -595,7 +616,7 @@ def train(
     out_dir: str,
     *,
     ecfg: expert.ExpertConfig | None = None,
-    supervised: Buffer | None = None,
+    supervised: Buffer | data_mod.EpisodeArrays | None = None,
     params: Any = None,
     run_config: dict[str, Any] | None = None,
     progress: bool = True,
@@ -609,14 +630,14 @@ def train(
     ``pool``: a pytree of episodes on the device; ``pick(pool, key) -> (EpisodeInputs
     [rollout_batch], pool indices [rollout_batch])`` is traced into the rollout (e.g.
     :func:`pick_from_inputs`, or ``eval.episodes.gather`` on its tables). ``supervised``: the
-    stored expert data (:func:`buffer_from_arrays`), needed by the alternating / two-stage
-    schedules. ``params``: initial navigator params (default ``navigator.init``). Resuming is
+    stored expert data (an ``EpisodeArrays``, or a device :func:`buffer_from_arrays`; see
+    :func:`supervised_batch`), needed by the alternating / two-stage schedules. ``params``: initial navigator params (default ``navigator.init``). Resuming is
     not supported: an ``out_dir`` with checkpoints is refused.
 
     Returns ``{"params", "opt_state", "buffer", "history"}``."""
     if dcfg.needs_supervised and supervised is None:
         raise ValueError(f"dagger.schedule={dcfg.schedule!r} takes supervised steps: pass the stored "
-                         f"expert data as supervised=buffer_from_arrays(...)")
+                         f"expert data as supervised=<EpisodeArrays> (shard_data.encode_native)")
     ckpt_dir = os.path.join(out_dir, "checkpoints")
     if os.path.isdir(ckpt_dir) and checkpoint.latest(ckpt_dir) is not None:
         raise ValueError(f"{out_dir} already holds checkpoints; resuming a DAgger run is not supported "
@@ -673,8 +694,8 @@ def train(
             k_roll, k_add, k_train = jax.random.split(key, 3)
             rec: dict[str, Any] = {"kind": ph.kind, "phase": n, "index": ph.index, "beta": ph.beta}
             if ph.kind == "supervised":
-                params, opt_state, st = train_from_buffer(params, opt_state, supervised, k_train, ncfg, ocfg,
-                                                          1, dcfg.batch_size)
+                batch, k_d = supervised_batch(supervised, k_train, dcfg.batch_size, ncfg.vision)
+                params, opt_state, st = batch_step(params, opt_state, batch, k_d, ncfg, ocfg)
                 rec.update(_train_record(jax.device_get(st)))
             else:
                 rows, rst = roll(params, pool, ph.beta, ph.index, k_roll)
