@@ -2,7 +2,7 @@
 
     python -m experiments.train_dagger --data DIR --out DIR [--schedule dagger|alternating|two_stage]
         [--preset small|paper] [--init CHECKPOINT] [--episodes N] [--policy auto|standing|PATH]
-        [--lr LR] [--t-max N] [--render-batch 256] [--no-progress]
+        [--lr LR] [--t-max N] [--render-batch 256] [--supervised-device-gib 8] [--no-progress]
         [--iterations 10] [--beta0 1.0] [--beta-decay 0.5] [--rollout-batch 8] [--decisions T]
         [--student greedy|sample] [--temperature 1.0] [--buffer-capacity 64]
         [--buffer-mode reservoir|ring] [--frame-dtype float32|bfloat16] [--train-steps 8]
@@ -56,6 +56,10 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     ap.add_argument("--lr", type=float, default=None, help="AdamW lr (default: OptimConfig's)")
     ap.add_argument("--t-max", type=int, default=None, help="steps per stored expert episode (default: longest)")
     ap.add_argument("--render-batch", type=int, default=256, help="cameras per re-render call (stored data)")
+    ap.add_argument("--supervised-device-gib", type=float, default=8.0,
+                    help="stored expert data go on the device, preprocessed (no host transfer per "
+                         "supervised step), when their frames fit in this many GiB; else each "
+                         "supervised batch is preprocessed from the host's raw frames when drawn")
     ap.add_argument("--no-progress", action="store_true")
     names = _dagger_flags(ap)
     return ap.parse_args(argv), names
@@ -77,6 +81,9 @@ def dagger_config(args: argparse.Namespace, names: list[str]):  # noqa: ANN201
                 raise ConfigError(f"{msg} (--{n.replace('_', '-')})") from None
     if not isinstance(args.episodes, int) or args.episodes < 1:
         raise ConfigError(f"--episodes={args.episodes!r}: must be an integer >= 1")
+    if not args.supervised_device_gib >= 0:
+        raise ConfigError(f"--supervised-device-gib={args.supervised_device_gib!r}: must be >= 0 "
+                          f"(0: never hold the stored data on the device)")
     if not os.path.isdir(args.data):
         raise ConfigError(f"--data {args.data}: no such dataset folder")
     return dcfg
@@ -146,8 +153,14 @@ def build(args: argparse.Namespace, dcfg, log=print):  # noqa: ANN001, ANN201
         log(f"stored expert data: re-rendering {n} episodes")
         arrays = shard_data.encode_native(ds, tok, ncfg.vision, ncfg.language.max_len, ncfg.num_actions,
                                           args.t_max, args.render_batch)
-        supervised = arrays  # drawn per supervised step (dagger.supervised_batch), not held on the device
-        log(f"stored expert data: {n} episodes x {arrays.t_max} steps, {int(arrays.valid.sum())} valid")
+        gib = D.buffer_bytes(len(arrays), arrays.t_max, ncfg, dcfg.frame_dtype) / 2**30
+        on_device = gib <= args.supervised_device_gib
+        # the same batches either way (dagger.supervised_batch)
+        supervised = D.buffer_from_arrays(arrays, dcfg.frame_dtype) if on_device else arrays
+        log(f"stored expert data: {n} episodes x {arrays.t_max} steps, {int(arrays.valid.sum())} valid; "
+            f"{gib:.2f} GiB preprocessed ({dcfg.frame_dtype}): "
+            + ("held on the device" if on_device else
+               f"over --supervised-device-gib {args.supervised_device_gib:g}, preprocessed per batch from the host"))
     run_config = {
         "vocab": loop.vocab_fingerprint(tok),
         "train": {"data_dir": os.path.abspath(args.data), "episodes": n, "init": args.init or None,
