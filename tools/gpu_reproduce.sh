@@ -9,7 +9,7 @@
 # NAV [paper] navigator preset, WORLD [paper] world preset (houses, 224x224 camera), GEN_B
 # [1024] generation batch, EVAL_B [256] evaluation batch, TRAIN_HOUSES [64], EVAL_HOUSES [16],
 # AGENTS [oracle forward random], GEN_ARGS [] config overrides for both datasets (e.g.
-# task.max_distance=2.5 for a quick CPU check), WORK [/tmp/repro] where the shards go (not sent back: frames
+# "task.min_distance=1.0 task.max_distance=2.5" for a quick CPU check), WORK [/tmp/repro] where the shards go (not sent back: frames
 # are re-rendered from them). Logs, stats, the training run's plots / config and every
 # evaluation report go under OUT; a summary of the headline numbers is printed at the end.
 # STEPS [gen train eval]: the parts to run; a part that finished (a .done marker in WORK) is

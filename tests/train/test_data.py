@@ -132,3 +132,36 @@ def test_action_counts():
 def test_folder_without_scene_is_not_an_error_for_episode_split(tmp_path):
     os.makedirs(tmp_path / "ep")
     assert data_mod.read_scene_id(str(tmp_path / "ep")) is None
+
+
+def test_prefetcher_returns_the_asked_batch_and_peek_does_not_advance():
+    calls = []
+
+    def fetch(idx):
+        calls.append(tuple(int(i) for i in idx))
+        return {"idx": np.asarray(idx).copy()}
+
+    b = data_mod.Batcher(10, 3, seed=1)
+    ref = data_mod.Batcher(10, 3, seed=1)
+    pre = data_mod.Prefetcher(fetch)
+    for _ in range(7):  # crosses two epochs (the incomplete tail is dropped)
+        idx = b.next()
+        np.testing.assert_array_equal(b.peek(), ref.__class__(10, 3, 1, **b.state()).next())
+        out = pre.get(idx, b.peek())
+        np.testing.assert_array_equal(out["idx"], ref.next())
+    # a prefetched batch that is not asked for is dropped and the asked one fetched
+    out = pre.get(np.array([9, 8, 7]))
+    assert out["idx"].tolist() == [9, 8, 7] and calls[-1] == (9, 8, 7)
+    pre.close()
+    assert len(calls) == 7 + 1 + 1  # 7 asked (1 fetched now, 6 prefetched), 1 wasted, 1 fetched now
+
+    def broken(idx):
+        if 1 in idx:
+            raise ValueError("episode 1: bad frame")
+        return idx
+
+    pre = data_mod.Prefetcher(broken)
+    assert pre.get(np.array([0]), np.array([1])).tolist() == [0]  # [1] fails in the background
+    with pytest.raises(ValueError, match="episode 1: bad frame"):  # and surfaces when asked for
+        pre.get(np.array([1]))
+    pre.close()

@@ -354,6 +354,50 @@ class Batcher:
         self.position += self.batch_size
         return idx
 
+    def peek(self) -> np.ndarray:
+        """The indices :meth:`next` will return, without advancing."""
+        return Batcher(self.n, self.batch_size, self.seed, self.epoch, self.position).next()
+
+
+class Prefetcher:
+    """Fetches the next batch in a background thread while the current one trains.
+
+    ``get(idx, next_idx)`` returns ``fetch(idx)``: the prefetched result when the last call
+    asked for these indices, else fetched now. It then starts ``fetch(next_idx)`` in the
+    background (``None``: nothing). The batches are the same with or without it; only the
+    host-side gather (and the transfer, when ``fetch`` puts the batch on the devices) overlaps
+    the device's step. ``enabled=False`` fetches in the calling thread."""
+
+    def __init__(self, fetch: Any, enabled: bool = True):
+        self.fetch = fetch
+        self._pool = None
+        if enabled:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="vln_jax_prefetch")
+        self._pending: tuple[np.ndarray, Any] | None = None
+
+    def get(self, idx: np.ndarray, next_idx: np.ndarray | None = None) -> Any:
+        out, hit = None, False
+        if self._pending is not None:
+            p_idx, fut = self._pending
+            self._pending = None
+            res = fut.result()  # a failed fetch raises here
+            if np.array_equal(p_idx, idx):
+                out, hit = res, True
+        if not hit:
+            out = self.fetch(idx)
+        if self._pool is not None and next_idx is not None:
+            nxt = np.array(next_idx, copy=True)
+            self._pending = (nxt, self._pool.submit(self.fetch, nxt))
+        return out
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        self._pending = None
+
 
 def eval_batches(n: int, batch_size: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """Fixed-order batches over ``0..n-1`` of exactly ``batch_size`` (the last padded by

@@ -485,10 +485,16 @@ def train(
 
         bar = tqdm(total=iterations, initial=start, desc="train", dynamic_ncols=True)
     val = None
+    # the next batch's gather and transfer overlap this step (one process: multi-host
+    # transfers stay on the main thread)
+    prefetch = data_mod.Prefetcher(lambda i: parallel.shard_batch(tr_arr.raw_batch(i), mesh),
+                                   enabled=jax.process_count() == 1)
     with open(log_path if lead else os.devnull, "a") as logf:
         for it in range(start + 1, iterations + 1):
             t0 = time.perf_counter()
-            b = parallel.shard_batch(tr_arr.raw_batch(batcher.next()[rows]), mesh)
+            idx = batcher.next()[rows]
+            nxt = batcher.peek()[rows] if it < iterations else None  # the batch after this one
+            b = prefetch.get(idx, nxt)  # raw frames on the devices
             b = data_mod.prepare_batch(b, cfg.vision)  # raw frames -> inputs, on the device
             params, opt_state, st = train_step(params, opt_state, b, jax.random.fold_in(rng, it),
                                                cfg, ocfg)
@@ -512,6 +518,7 @@ def train(
             if it % ckpt_every == 0 or it == iterations:
                 logf.flush()
                 save(it)
+    prefetch.close()
     if bar is not None:
         bar.close()
 
