@@ -71,16 +71,6 @@ for a in $AGENTS; do
   step "eval_$a" python -m experiments.evaluate --agent "$a" --data "$unseen" --split unseen \
     --episodes "$E" --batch "$EVAL_B" --out "$out/eval_$a" --videos 0 --maps 1 --no-progress
 done
-python - "$out" <<'EOF'
-import json, os, sys
-out = sys.argv[1]
-for name in sorted(os.listdir(out)):
-    p = os.path.join(out, name, "results.json")
-    if name.startswith("eval_") and os.path.exists(p):
-        s = json.load(open(p)).get("summary", {}).get("overall", {})
-        print(name, {k: s.get(k) for k in ("episodes", "success", "oracle_success", "spl", "progress", "ne")})
-log = os.path.join(out, "train", "log.jsonl")
-if os.path.exists(log):
-    vals = [json.loads(x) for x in open(log) if '"val' in x]
-    print("last validation:", vals[-1] if vals else None)
-EOF
+python tools/repro_table.py "$out"  # table.md / table.json in OUT (issue 6's table)
+log=$out/train/log.jsonl
+[ -f "$log" ] && echo "last validation: $(grep '"val' "$log" | tail -1)"
