@@ -631,8 +631,9 @@ def train(
     [rollout_batch], pool indices [rollout_batch])`` is traced into the rollout (e.g.
     :func:`pick_from_inputs`, or ``eval.episodes.gather`` on its tables). ``supervised``: the
     stored expert data (an ``EpisodeArrays``, or a device :func:`buffer_from_arrays`; see
-    :func:`supervised_batch`), needed by the alternating / two-stage schedules. ``params``: initial navigator params (default ``navigator.init``). Resuming is
-    not supported: an ``out_dir`` with checkpoints is refused.
+    :func:`supervised_batch`), needed by the alternating / two-stage schedules. ``params``:
+    initial navigator params (default ``navigator.init``). Resuming is not supported: an
+    ``out_dir`` with checkpoints is refused.
 
     Returns ``{"params", "opt_state", "buffer", "history"}``."""
     if dcfg.needs_supervised and supervised is None:

@@ -366,7 +366,8 @@ class Prefetcher:
     asked for these indices, else fetched now. It then starts ``fetch(next_idx)`` in the
     background (``None``: nothing). The batches are the same with or without it; only the
     host-side gather (and the transfer, when ``fetch`` puts the batch on the devices) overlaps
-    the device's step. ``enabled=False`` fetches in the calling thread."""
+    the device's step. ``enabled=False`` fetches in the calling thread. A context manager
+    (closes its thread on exit, also when the loop raises)."""
 
     def __init__(self, fetch: Any, enabled: bool = True):
         self.fetch = fetch
@@ -391,6 +392,12 @@ class Prefetcher:
             nxt = np.array(next_idx, copy=True)
             self._pending = (nxt, self._pool.submit(self.fetch, nxt))
         return out
+
+    def __enter__(self) -> Prefetcher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def close(self) -> None:
         if self._pool is not None:

@@ -489,7 +489,7 @@ def train(
     # transfers stay on the main thread)
     prefetch = data_mod.Prefetcher(lambda i: parallel.shard_batch(tr_arr.raw_batch(i), mesh),
                                    enabled=jax.process_count() == 1)
-    with open(log_path if lead else os.devnull, "a") as logf:
+    with open(log_path if lead else os.devnull, "a") as logf, prefetch:
         for it in range(start + 1, iterations + 1):
             t0 = time.perf_counter()
             idx = batcher.next()[rows]
@@ -518,7 +518,6 @@ def train(
             if it % ckpt_every == 0 or it == iterations:
                 logf.flush()
                 save(it)
-    prefetch.close()
     if bar is not None:
         bar.close()
 
