@@ -22,7 +22,10 @@ config, so ``experiments.evaluate`` and ``experiments.train_dagger --init`` pick
 Teacher-forced training scans the same per-step memory update the closed-loop agent runs; the
 long-term bank is not used in training (it is built at evaluation: ``evaluate --bank``).
 
-Rerunning with the same --out resumes from its newest checkpoint. The batch is sharded over
+Rerunning with the same --out resumes from its newest checkpoint. SIGTERM (timeout, SLURM)
+finishes the current step, checkpoints it and exits with 143, so a killed run loses nothing
+(``timeout -k`` should leave a compile's worth of grace). --no-progress prints about 20 plain
+progress lines instead of the bar (with the ETA), for batch-job logs. The batch is sharded over
 every local device (--batch-size is the global batch, divisible by the device count); for
 several hosts set JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID (or
 VLN_DISTRIBUTED=auto on SLURM etc.) and start the same command on every host.
@@ -90,11 +93,18 @@ def main(argv: list[str] | None = None) -> int:
     ocfg = OptimConfig() if args.lr is None else OptimConfig(lr=args.lr)
     cfg = dataclasses.replace(preset(args.preset), compute_dtype=args.precision,
                               num_actions=num_actions, memory=args.memory)
-    out = train(cfg, args.data, args.out, iterations=args.iterations,
-                batch_size=args.batch_size, val_every=args.val_every, ckpt_every=args.ckpt_every,
-                seed=args.seed, progress=not args.no_progress, optim_cfg=ocfg,
-                t_max=args.t_max, split=args.split, render_batch=args.render_batch,
-                frames=args.frames, frame_memory_gib=args.frame_memory_gib)
+    from vln_jax.train.interrupt import TrainingStopped
+
+    try:
+        out = train(cfg, args.data, args.out, iterations=args.iterations,
+                    batch_size=args.batch_size, val_every=args.val_every,
+                    ckpt_every=args.ckpt_every, seed=args.seed, progress=not args.no_progress,
+                    optim_cfg=ocfg, t_max=args.t_max, split=args.split,
+                    render_batch=args.render_batch, frames=args.frames,
+                    frame_memory_gib=args.frame_memory_gib)
+    except TrainingStopped as e:
+        print(e)
+        return e.exit_code
     v = out["val"]
     print(f"val loss {v['loss']:.4f} accuracy {v['accuracy']:.3f} -> {args.out}")
     return 0

@@ -12,6 +12,12 @@
 # "task.min_distance=1.0 task.max_distance=2.5" for a quick CPU check), WORK [/tmp/repro] where the shards go (not sent back: frames
 # are re-rendered from them). Logs, stats, the training run's plots / config and every
 # evaluation report go under OUT; a summary of the headline numbers is printed at the end.
+# DEADLINE_S []: seconds this script may run (e.g. 540 in a 600 s call). Each part then runs
+# under `timeout`: SIGTERM 60 s before the part's share ends (training checkpoints the step in
+# flight and stops; a rerun resumes there), SIGKILL at its end, 20 s kept for packing.
+# The generated shards (a few MB: poses and labels, frames are re-rendered) are copied to
+# OUT/datasets with their .done markers, so a later call can carry them and skip generation:
+# WORK=<carried copy> STEPS="train eval".
 # STEPS [gen train eval]: the parts to run; a part that finished (a .done marker in WORK) is
 # skipped, so on a warm machine (WORK survives between calls) a second call goes on where the
 # first stopped: e.g. STEPS="gen train" then STEPS=eval. Only 8 files come back from $OUT, so
@@ -25,6 +31,7 @@ E=${E:-1000} BS=${BS:-16} NAV=${NAV:-paper} WORLD=${WORLD:-paper} GEN_B=${GEN_B:
 EVAL_B=${EVAL_B:-256} TRAIN_HOUSES=${TRAIN_HOUSES:-64} EVAL_HOUSES=${EVAL_HOUSES:-16}
 AGENTS=${AGENTS:-oracle forward random} WORK=${WORK:-/tmp/repro} STEPS=${STEPS:-gen train eval}
 mkdir -p "$out" "$WORK"
+t_script=$(date +%s)
 train=$WORK/train_$n unseen=$WORK/unseen_$E run=$WORK/nav_${NAV}_$n
 
 wants() { [[ " $STEPS " == *" $1 "* ]]; }  # wants PART: is PART in STEPS
@@ -34,7 +41,13 @@ step() {  # step NAME CMD...: run CMD with its log in OUT/NAME.log; print rc, se
   shift
   if [ -e "$WORK/.done_$name" ]; then echo "$name: done in an earlier call"; return 0; fi
   t0=$(date +%s)
-  "$@" > "$out/$name.log" 2>&1
+  local limit=()
+  if [ -n "${DEADLINE_S:-}" ]; then  # this part's share: what is left, less 20 s for packing
+    local left=$(( t_script + DEADLINE_S - t0 - 20 ))
+    if [ $left -lt 90 ]; then echo "$name: skipped, ${left} s left of DEADLINE_S=$DEADLINE_S"; return 1; fi
+    limit=(timeout -s TERM -k 60 $(( left - 60 )))
+  fi
+  "${limit[@]}" "$@" > "$out/$name.log" 2>&1
   local rc=$?
   echo "$name rc=$rc $(( $(date +%s) - t0 )) s"
   tail -3 "$out/$name.log"
@@ -45,8 +58,9 @@ step() {  # step NAME CMD...: run CMD with its log in OUT/NAME.log; print rc, se
 gen() {  # gen NAME EPISODES DIR SEED HOUSES
   step "$1" python -m experiments.generate_dataset --episodes "$2" --out "$3" --seed "$4" \
     --houses "$5" --batch "$GEN_B" --preset "$WORLD" --no-progress $GEN_ARGS || return 1
-  mkdir -p "$out/$1"
+  mkdir -p "$out/$1" "$out/datasets"
   cp "$3"/stats.json "$3"/config.json "$3"/manifest.json "$out/$1/" 2>/dev/null
+  cp -r "$3" "$WORK/.done_$1" "$out/datasets/"  # for WORK=<carried copy> in a later call
   return 0
 }
 

@@ -95,6 +95,47 @@ def test_resume_matches_uninterrupted(dataset, tmp_path):
         train(CFG, dataset, part_dir, iterations=6, **{**KW, "batch_size": 1})
 
 
+def test_sigterm_checkpoints_the_step_and_a_rerun_resumes(dataset, tmp_path, capsys):
+    """SIGTERM mid-run: the step in flight finishes and is checkpointed, TrainingStopped names
+    it (exit code 143); the rerun resumes there, every iteration logged exactly once."""
+    import signal
+    import threading
+    import time
+
+    from vln_jax.train.interrupt import TrainingStopped
+
+    run = str(tmp_path / "term")
+    log = os.path.join(run, "log.jsonl")
+
+    def kill_after_first_step() -> None:  # the loop's log gets its first train line
+        t_end = time.time() + 300
+        while time.time() < t_end:
+            if os.path.exists(log) and '"kind": "train"' in open(log).read():
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            time.sleep(0.005)
+
+    killer = threading.Thread(target=kill_after_first_step, daemon=True)
+    killer.start()
+    with pytest.raises(TrainingStopped) as info:
+        train(CFG, dataset, run, iterations=60, **{**KW, "ckpt_every": 1000})
+    killer.join()
+    k = info.value.iteration
+    assert 1 <= k < 60 and info.value.exit_code == 128 + signal.SIGTERM
+    assert info.value.checkpoint.endswith(f"ckpt_{k:08d}") and os.path.isdir(info.value.checkpoint)
+    assert f"stopped by SIGTERM after iteration {k}" in str(info.value)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is gone again
+    out = capsys.readouterr().out
+    assert "train 1/60: loss" in out and "includes its compile" in out and "data ready in" in out
+
+    resumed = train(CFG, dataset, run, iterations=k + 2, **KW)
+    assert [r["iter"] for r in resumed["history"]] == list(range(1, k + 3))
+    with open(log) as f:
+        logged = [json.loads(ln)["iter"] for ln in f if '"kind": "train"' in ln]
+    assert logged == list(range(1, k + 3))  # none lost, none twice
+    assert f"resumed from {info.value.checkpoint} at iteration {k}" in capsys.readouterr().out
+
+
 def test_house_split_action_plot_and_refused_checkpoints(dataset, tmp_path):
     import dataclasses
 

@@ -30,6 +30,11 @@
   ``checkpoint.latest`` and continues bit-exactly (log lines after that step are dropped); a
   checkpoint of another navigator config (preset) or trained with another vocab is refused
   with a ``CheckpointError`` naming what differs (checked before any array is read);
+- SIGTERM (``timeout``, SLURM pre-emption; ``interrupt.StopOnSignal``) finishes the current
+  step, checkpoints it and raises ``interrupt.TrainingStopped``: rerunning resumes there, no
+  step lost or repeated (on several hosts every process must receive the signal);
+- without a progress bar (``progress=False``), about 20 plain progress lines per run
+  (iteration, loss, accuracy, samples/s, elapsed, ETA) and every validation result;
 - ``out_dir/log.jsonl`` (one JSON object per training / validation record),
   ``out_dir/config.json``, ``out_dir/loss.png``, ``out_dir/actions.png`` (expert action
   distribution, train vs validation), ``out_dir/confusion.json`` (final validation confusion
@@ -66,6 +71,7 @@ from vln_jax.model.tokenizer import Tokenizer, train_vocab
 from vln_jax.train import checkpoint, optim, parallel
 from vln_jax.train import data as data_mod
 from vln_jax.train.config import OptimConfig
+from vln_jax.train.interrupt import StopOnSignal, TrainingStopped
 from vln_jax.train.losses import masked_cross_entropy
 
 LOG_FILE = "log.jsonl"
@@ -322,6 +328,19 @@ def _install_vocab(src: str, dst: str) -> None:
     os.replace(tmp, dst)
 
 
+def _progress_line(it: int, start: int, iterations: int, st: dict[str, float], sps: float,
+                   elapsed: float, first_s: float) -> str:
+    """One plain progress line (runs without a progress bar, e.g. logs of batch jobs):
+    iteration, loss, accuracy, this step's speed, time since the loop began and the ETA at
+    the mean speed of the steps after the first (``first_s``: the first, with its compile)."""
+    line = (f"train {it}/{iterations}: loss {st['loss']:.4f} accuracy {st['accuracy']:.3f} "
+            f"{sps:.1f} samples/s, {elapsed:.0f} s elapsed")
+    if it == start + 1:
+        return line + " (the first step includes its compile)"
+    eta = (elapsed - first_s) / (it - start - 1) * (iterations - it)
+    return line + f", eta {eta:.0f} s"
+
+
 def train(
     cfg: NavigatorConfig,
     data_dir: str,
@@ -351,6 +370,7 @@ def train(
     ``frames`` / ``frame_memory_gib`` (native data): hold the raw frames in host memory, or
     re-render each batch's frames when drawn (``shard_data.encode_native``); "auto" holds them
     when they fit in ``frame_memory_gib`` GiB. Both give the same frames."""
+    t_setup = time.perf_counter()
     ocfg = OptimConfig() if optim_cfg is None else optim_cfg
     if split not in SPLITS:
         raise ValueError(f"split={split!r}: accepted values are {list(SPLITS)}")
@@ -472,12 +492,12 @@ def train(
     if lead:
         _write_log(log_path, recs)
 
-    def save(it: int, tag: str | None = None) -> None:
+    def save(it: int, tag: str | None = None) -> str | None:
         if not lead:
-            return
+            return None
         extra = {"rng": np.asarray(jax.random.key_data(rng)), "iteration": it,
                  "best_val_loss": best, **batcher.state()}
-        checkpoint.save(ckpt_dir, it, params, opt_state, run_cfg, extra, tag=tag)
+        return checkpoint.save(ckpt_dir, it, params, opt_state, run_cfg, extra, tag=tag)
 
     bar = None
     if progress and lead:
@@ -489,7 +509,13 @@ def train(
     # transfers stay on the main thread)
     prefetch = data_mod.Prefetcher(lambda i: parallel.shard_batch(tr_arr.raw_batch(i), mesh),
                                    enabled=jax.process_count() == 1)
-    with open(log_path if lead else os.devnull, "a") as logf, prefetch:
+    say = print if lead and not progress else (lambda *_: None)  # plain lines without a bar
+    every = max(1, (iterations - start) // 20)  # ~20 lines per run, and the first step
+    todo = (f"iterations {start + 1}-{iterations}" if start < iterations else
+            f"nothing to train (the checkpoint is at iteration {start} >= {iterations})")
+    say(f"data ready in {time.perf_counter() - t_setup:.1f} s; {todo}")
+    t_run, first_s = time.perf_counter(), 0.0
+    with open(log_path if lead else os.devnull, "a") as logf, prefetch, StopOnSignal() as stop:
         for it in range(start + 1, iterations + 1):
             t0 = time.perf_counter()
             idx = batcher.next()[rows]
@@ -507,17 +533,26 @@ def train(
                 bar.update(1)
                 bar.set_postfix(loss=f"{st['loss']:.4f}", acc=f"{st['accuracy']:.3f}",
                                 sps=f"{sps:.1f}")
+            elapsed = time.perf_counter() - t_run
+            first_s = elapsed if it == start + 1 else first_s
+            if it == start + 1 or (it - start) % every == 0 or it == iterations:
+                say(_progress_line(it, start, iterations, st, sps, elapsed, first_s))
             if it % val_every == 0 or it == iterations:
                 val = evaluate(params, va_arr, batch_size, cfg, mesh)
                 vrec = {"kind": "val", "iter": it, "loss": val["loss"], "accuracy": val["accuracy"]}
                 recs.append(vrec)
                 logf.write(json.dumps(vrec) + "\n")
+                say(f"val {it}: loss {val['loss']:.4f} accuracy {val['accuracy']:.3f}")
                 if val["loss"] < best:
                     best = val["loss"]
                     save(it, tag="best")
+            saved = None
             if it % ckpt_every == 0 or it == iterations:
                 logf.flush()
-                save(it)
+                saved = save(it)
+            if stop.requested and it < iterations:  # SIGTERM: keep this step, then stop
+                logf.flush()
+                raise TrainingStopped(it, saved or save(it), stop.signum)
     if bar is not None:
         bar.close()
 
