@@ -1,11 +1,11 @@
-"""Benchmarks (GPU). ``python -m experiments.benchmark world|locomotion|navigator|dataset|eval|scaling [flags]``;
+"""Benchmarks (GPU). ``python -m experiments.benchmark world|locomotion|navigator|navigator_parts|dataset|eval|scaling [flags]``;
 JSON under bench/results/."""
 
 from __future__ import annotations
 
 import sys
 
-SUITES = ("world", "locomotion", "navigator", "dataset", "eval", "scaling")
+SUITES = ("world", "locomotion", "navigator", "navigator_parts", "dataset", "eval", "scaling")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -26,6 +26,10 @@ def main(argv: list[str] | None = None) -> None:
         from bench import navigator
 
         navigator.main(argv[1:])
+    elif argv[0] == "navigator_parts":
+        from bench import navigator_parts
+
+        navigator_parts.main(argv[1:])
     elif argv[0] == "dataset":
         from bench import dataset
 

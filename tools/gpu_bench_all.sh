@@ -2,7 +2,8 @@
 # One GPU call that runs every benchmark with a per-suite time limit, so one slow suite cannot
 # cost the others (the session has about 10 minutes per call). Usage on the device machine:
 #   source tools/gpu_env.sh <commit> && bash tools/gpu_bench_all.sh "$OUT" [suite ...]
-# Suites: locomotion (quality) throughput dataset navigator eval render (default: all, in that order). Each writes
+# Suites: locomotion (quality) throughput dataset navigator eval render (default: all, in that order),
+# and navigator_parts (the navigator step split into vision / language / recurrent, JAX vs torch). Each writes
 # its JSON under $OUT as it goes and its log to $OUT/<suite>.log. The limits add up to more than
 # one 600 s call: pass two or three suites per call (measured compiles: dataset B=1024 71 s,
 # eval whole rollout B=256 96 s, both on an H200). A suite's limit and batches can be overridden
@@ -21,6 +22,9 @@ for s in $suites; do
                   --houses 16 --physics-decisions 2 --out "$out" ;;
     navigator)  timeout ${T_navigator:-140} python -m experiments.benchmark navigator --preset paper --batches ${B_navigator:-2,16} --steps 64 \
                   --precision tf32 --impls ${NAV_IMPLS:-jax,torch_eager,torch_compile} --reps 5 --warmup 2 --budget-s ${NAV_BUDGET:-90} --grace-s ${NAV_GRACE:-40} --out "$out" ;;
+    navigator_parts) timeout ${T_navigator_parts:-300} python -m experiments.benchmark navigator_parts --preset paper \
+                  --batch ${B_navigator_parts:-32} --steps 64 --precision tf32 --impls ${NAV_IMPLS:-jax,torch_eager} \
+                  --reps 5 --warmup 2 --timeout-s 200 --out "$out" ;;
     eval)       timeout ${T_eval:-240} python -m experiments.benchmark eval --batches ${B_eval:-256,1024} --decisions 4 --reps 1 \
                   --out "$out" ${EVAL_ARGS} ;;
     render)     timeout ${T_render:-120} python -m experiments.benchmark world --part render --pallas --out "$out" ;;

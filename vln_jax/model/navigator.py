@@ -229,15 +229,24 @@ def apply(params: Params, ids: jax.Array, mask: jax.Array, rgb: jax.Array, depth
     vis = visual_tokens(params, rgb, depth, cfg, deterministic=deterministic, key=key)  # [T, H]
     if cfg.memory != "none":
         return recur(params, lang, mask, vis, cfg, bank=bank, return_attention=return_attention)
+    out = scan_steps(params, lang, mask, vis)
+    if not return_attention:
+        out = out._replace(lang_attention=None, visual_attention=None)
+    return out
+
+
+def scan_steps(params: Params, lang: jax.Array, lang_mask: jax.Array, vis: jax.Array) -> Outputs:
+    """The recurrence without memory: lang [L, H] (:func:`encode_language`), lang_mask [L],
+    vis [T, H] (:func:`visual_tokens`) -> :class:`Outputs` with the attention weights.
+    ``params``: the compute params (:func:`compute_params`). The language keys / values are
+    projected once, then :func:`step` is scanned over T from the [CLS] token."""
     lang_kv = lxrt.language_kv(params["lxrt"], lang)  # ([N, L, nh, dh], [N, L, nh, dh])
 
     def body(state, v):
-        new_state, logits, w = step(params, state, v, lang, mask, lang_kv)
+        new_state, logits, w = step(params, state, v, lang, lang_mask, lang_kv)
         return new_state, (logits, new_state, w)
 
     _, (logits, states, (w_lang, w_vis)) = jax.lax.scan(body, lang[0], vis)
-    if not return_attention:
-        w_lang = w_vis = None
     return Outputs(logits, states, w_lang, w_vis)
 
 

@@ -1,0 +1,61 @@
+"""The per-part navigator benchmark: FLOP split, table arithmetic, and each implementation's
+parts running on both implementations (small preset, CPU)."""
+
+import pytest
+import torch  # noqa: F401  (test extra: imported, never skipped)
+
+from bench import navigator_parts as parts
+from vln_jax.model import navigator
+from vln_jax.model.flops import navigator_flops
+
+
+@pytest.mark.parametrize("name", ["small", "paper"])
+def test_part_flops_add_up_to_the_navigator_forward(name):
+    cfg = navigator.preset(name)
+    f = parts.part_flops(cfg, batch=3, steps=7)
+    assert set(f) == set(parts.PARTS) and min(f.values()) > 0
+    assert sum(f.values()) == 3 * navigator_flops(cfg, 7)["forward"]
+
+
+def test_shares_mfu_and_speedups():
+    cfg = navigator.preset("small")
+    rows = [{"impl": i, "part": p, "mode": m, "s": s, "status": "ok"}
+            for i, scale in (("jax", 1.0), ("torch_eager", 3.0))
+            for p, s0 in zip(parts.PARTS, (0.5, 0.2, 0.3), strict=True)
+            for m, s in (("forward", s0 * scale), ("forward+backward", 3 * s0 * scale))]
+    rows.append({"impl": "torch_compile", "status": "timeout", "error": "killed after 9 s"})
+    parts.finish_rows(rows, cfg, 2, 4, peak=1e12)
+    ok = [r for r in rows if "s" in r]
+    for impl in ("jax", "torch_eager"):
+        for mode in ("forward", "forward+backward"):
+            share = sum(r["share"] for r in ok if r["impl"] == impl and r["mode"] == mode)
+            assert share == pytest.approx(1.0)
+    fl = parts.part_flops(cfg, 2, 4)
+    v = next(r for r in ok if r["impl"] == "jax" and r["part"] == "vision" and r["mode"] == "forward+backward")
+    assert v["gflop"] == pytest.approx(3 * fl["vision"] / 1e9)
+    assert v["mfu"] == pytest.approx(3 * fl["vision"] / 1.5 / 1e12)
+    sp = parts.speedups(rows)
+    assert len(sp) == 6 and all(s["jax_over_torch_eager"] == pytest.approx(3.0) for s in sp)
+    assert all("jax_over_torch_compile" not in s for s in sp)
+
+
+def test_each_implementation_times_every_part(monkeypatch):
+    """The GPU call's code at tiny sizes: torch eager runs all 3 parts x 2 modes; JAX the
+    language part (its driver loop is the same for every part; each JAX part is a navigator
+    function the model tests cover, the recurrent one ``navigator.scan_steps`` itself)."""
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    for impl, names in (("torch_eager", parts.PARTS), ("jax", ("language",))):
+        rows = parts.run_impl("small", impl, batch=1, steps=2, precision="fp32", reps=1,
+                              warmup=1, names=names)
+        assert [(r["part"], r["mode"]) for r in rows] == [
+            (p, m) for p in names for m in ("forward", "forward+backward")], impl
+        assert all(r["impl"] == impl and r["s"] > 0 and r["compile_s"] > 0 for r in rows)
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(SystemExit):
+        parts.main(["--impls", "jax,tensorflow"])
+    with pytest.raises(SystemExit):
+        parts.main(["--batch", "0"])
+    with pytest.raises(SystemExit):
+        parts.main(["--parts", "vision,optimiser"])
