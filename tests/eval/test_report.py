@@ -88,11 +88,15 @@ def test_render_poses_pads_to_a_length_bucket_and_equals_one_by_one():
 
     from tests.world.test_render import make_house
     from vln_jax.config import CameraConfig
+    from vln_jax.sim_jit import sim_jit
     from vln_jax.world import camera, render
 
     cam = CameraConfig(width=16, height=12, fov_deg=90.0, max_depth=10.0, mount="head")
     house = make_house()
     R._RENDER.pop(cam, None)
+    # the reference: render.render at one camera pose, jitted on its own (one compile for the 8
+    # frames; eager op-by-op rendering took ~40 s on CPU)
+    single = sim_jit(lambda sc, p, q: render.render(sc, *camera.camera_pose(p, q, cam.mount), cam))
     pos = np.array([[1.0 + 0.4 * i, 1.5 + 0.2 * i, 0.3] for i in range(5)], np.float32)  # [5, 3]
     yaw = np.linspace(0.0, 2.0, 5)
     quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], 1).astype(np.float32)  # [5, 4]
@@ -100,8 +104,7 @@ def test_render_poses_pads_to_a_length_bucket_and_equals_one_by_one():
         rgb, depth = R.render_poses(house, pos[:t], quat[:t], cam)
         assert rgb.shape == (t, 12, 16, 3) and rgb.dtype == np.uint8 and depth.shape == (t, 12, 16)
         for i in range(t):
-            cp, cq = camera.camera_pose(jnp.asarray(pos[i]), jnp.asarray(quat[i]), cam.mount)
-            fr = render.render(house, cp, cq, cam)
+            fr = single(house, jnp.asarray(pos[i]), jnp.asarray(quat[i]))
             np.testing.assert_allclose(rgb[i].astype(np.int16), np.asarray(fr.rgb).astype(np.int16), atol=1)
             np.testing.assert_allclose(depth[i], np.asarray(fr.depth), rtol=1e-5, atol=1e-6)
     assert R._RENDER[cam]._cache_size() == 1  # 3 and 5 poses: one program

@@ -25,6 +25,7 @@ from vln_jax.config import CameraConfig, GeodesicConfig, _check_float, _check_in
 from vln_jax.locomotion import policy as loco_policy
 from vln_jax.locomotion.env import policy_observation
 from vln_jax.nav.expert import COMMANDS, STOP
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import camera, geodesic, physics, render
 from vln_jax.world.scene_arrays import SceneArrays
 
@@ -89,10 +90,18 @@ def trunk_tilt_cos(data: mjx.Data) -> jax.Array:
     return data.xmat[1][2, 2]  # z-axis of the trunk vs world z
 
 
+# ``render.render`` as a nested jit: the reset and every step of a program render one camera with
+# the same shapes, so JAX traces the renderer once per program and reuses that trace (under vmap
+# its batching rule traces the renderer three times a call: ~3 s a call on CPU). XLA inlines the
+# call, so the compiled program computes the same values (checked bit for bit on a closed-loop
+# navigator rollout: every output equal; tracing 19.2 -> 13.2 s).
+_render = sim_jit(render.render, static_argnames=("cfg", "tiling"))
+
+
 def observe(env: NavEnv, state_data: mjx.Data, scene: SceneArrays, cam_offset: jax.Array) -> render.Frame:
     """The frame of the camera at ``cam_offset`` [3] (trunk frame) on the robot of ``state_data``."""
     pos, quat = camera.camera_pose(state_data.qpos[:3], state_data.qpos[3:7], cam_offset)
-    return render.render(scene, pos, quat, env.cfg.camera)
+    return _render(scene, pos, quat, cfg=env.cfg.camera)
 
 
 def blank_frame() -> render.Frame:
