@@ -4,7 +4,8 @@
         [--preset small|paper] [--iterations 1000] [--batch-size 8] [--val-every 100] \
         [--ckpt-every 100] [--seed 0] [--lr 1e-5] [--split episode|house] \
         [--precision float32|bfloat16] [--t-max N] [--num-actions 3|4] [--render-batch 256] \
-        [--frames auto|memory|rerender] [--frame-memory-gib 32] [--memory none|short_long|topological|combined]
+        [--frames auto|memory|rerender] [--frame-memory-gib 32] [--t-buckets 1]
+        [--memory none|short_long|topological|combined]
 
 --data DIR: a native dataset (DIR/manifest.json, written by experiments.generate_dataset:
 frames re-rendered from the stored camera poses, tokens and vocab.txt from the dataset, depth
@@ -56,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--precision", default="float32", choices=("float32", "bfloat16"),
                     help="matmul dtype (bfloat16: mixed precision, float32 master weights)")
     ap.add_argument("--t-max", type=int, default=None, help="steps per episode (default: longest)")
+    ap.add_argument("--t-buckets", type=int, default=1,
+                    help="length buckets: each batch is drawn within one and padded to its edge, "
+                         "not to the longest episode (1: off; each bucket compiles the step once)")
     ap.add_argument("--num-actions", type=int, default=None, choices=(3, 4),
                     help="navigator actions (default: native data: 3 for R2R, 4 for "
                          "long-horizon; folders: 3)")
@@ -101,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
                     ckpt_every=args.ckpt_every, seed=args.seed, progress=not args.no_progress,
                     optim_cfg=ocfg, t_max=args.t_max, split=args.split,
                     render_batch=args.render_batch, frames=args.frames,
-                    frame_memory_gib=args.frame_memory_gib)
+                    frame_memory_gib=args.frame_memory_gib, t_buckets=args.t_buckets)
     except TrainingStopped as e:
         print(e)
         return e.exit_code

@@ -8,6 +8,8 @@
 # Environment (defaults in brackets): E [1000] evaluation episodes, BS [16] training batch,
 # NAV [paper] navigator preset, WORLD [paper] world preset (houses, 224x224 camera), GEN_B
 # [1024] generation batch, EVAL_B [256] evaluation batch, TRAIN_HOUSES [64], EVAL_HOUSES [16],
+# TBUCKETS [1] length buckets for training (train_navigator --t-buckets; 3 pads 869 episodes
+# to 70 steps on average instead of 157, but compiles the step 3 times: worth it for long runs),
 # AGENTS [oracle forward random], GEN_ARGS [] config overrides for both datasets (e.g.
 # "task.min_distance=1.0 task.max_distance=2.5" for a quick CPU check), WORK [/tmp/repro] where the shards go (not sent back: frames
 # are re-rendered from them). Logs, stats, the training run's plots / config and every
@@ -30,6 +32,7 @@ iters=${3:-300}
 E=${E:-1000} BS=${BS:-16} NAV=${NAV:-paper} WORLD=${WORLD:-paper} GEN_B=${GEN_B:-1024}
 EVAL_B=${EVAL_B:-256} TRAIN_HOUSES=${TRAIN_HOUSES:-64} EVAL_HOUSES=${EVAL_HOUSES:-16}
 AGENTS=${AGENTS:-oracle forward random} WORK=${WORK:-/tmp/repro} STEPS=${STEPS:-gen train eval}
+TBUCKETS=${TBUCKETS:-1}
 mkdir -p "$out" "$WORK"
 t_script=$(date +%s)
 train=$WORK/train_$n unseen=$WORK/unseen_$E run=$WORK/nav_${NAV}_$n
@@ -70,7 +73,7 @@ if wants gen; then
 fi
 if wants train; then
   step train python -m experiments.train_navigator --data "$train" --out "$run" --preset "$NAV" \
-    --iterations "$iters" --batch-size "$BS" --no-progress
+    --iterations "$iters" --batch-size "$BS" --t-buckets "$TBUCKETS" --no-progress
   mkdir -p "$out/train"
   for f in log.jsonl loss.png actions.png confusion.json config.json; do
     cp "$run/$f" "$out/train/" 2>/dev/null

@@ -35,6 +35,14 @@ Splits:
 
 :class:`Batcher` yields training batches of size B from a seeded permutation per epoch (the
 last incomplete batch of an epoch is dropped) and is resumable from ``(epoch, position)``.
+
+Length buckets (``train --t-buckets N``): every batch is padded to ``T_max``, the longest
+episode, by default; the step's cost grows with T, and real episodes are mostly much shorter
+(869 native R2R episodes: mean 43 steps, p90 71, max 157). :func:`bucket_edges` picks N
+edges (multiples of 8, the last the longest episode) that minimise the padded steps of the training
+episodes; a :class:`Batcher` given ``groups`` draws each batch from one bucket, and
+:meth:`EpisodeArrays.raw_batch` pads it to its bucket's edge only (``t=``). Each distinct T is
+one more compile of the train step, so N is a trade: a few buckets for long runs.
 """
 
 from __future__ import annotations
@@ -125,12 +133,24 @@ class EpisodeArrays:
         return EpisodeArrays(self.ids[idx], self.lang_mask[idx], self.actions[idx], self.valid[idx],
                              self.row_start[idx], self.frames, self.vision, self.num_truncated)
 
-    def raw_batch(self, idx: Sequence[int] | np.ndarray) -> dict[str, np.ndarray]:
+    @property
+    def lengths(self) -> np.ndarray:
+        """[N] int64: each episode's fed steps (its valid prefix)."""
+        return self.valid.sum(axis=1).astype(np.int64)
+
+    def raw_batch(self, idx: Sequence[int] | np.ndarray, t: int | None = None) -> dict[str, np.ndarray]:
         """Episodes ``idx`` [B] -> ids [B, L], lang_mask [B, L], actions [B, T], valid [B, T],
         rgb_raw [B, T, H, W, 3] uint8 and depth_raw [B, T, H, W] float32 metres (zeros past
-        each episode's last fed step)."""
+        each episode's last fed step). T = ``t`` (a length bucket's edge: no episode of the
+        batch may be longer) or ``t_max``."""
         idx = np.asarray(idx, dtype=np.int64)
-        valid = self.valid[idx]  # [B, T]
+        valid = self.valid[idx]  # [B, T_max]
+        if t is not None:
+            longest = int(valid.sum(axis=1).max(initial=0))
+            if not longest <= t <= self.t_max:
+                raise ValueError(f"raw_batch: t={t} must be in [{longest} (the batch's longest "
+                                 f"episode), {self.t_max} (t_max)]")
+            valid = valid[:, :t]
         b, t = valid.shape
         lens = valid.sum(axis=1)  # [B]
         rows = np.concatenate([self.row_start[i] + np.arange(n) for i, n in zip(idx, lens)])  # [R]
@@ -140,7 +160,7 @@ class EpisodeArrays:
         depth = np.zeros((b * t, h, w), np.float32)
         if len(rows):
             rgb[slots], depth[slots] = self.frames.gather(rows)
-        return {"ids": self.ids[idx], "lang_mask": self.lang_mask[idx], "actions": self.actions[idx],
+        return {"ids": self.ids[idx], "lang_mask": self.lang_mask[idx], "actions": self.actions[idx, :t],
                 "valid": valid, "rgb_raw": rgb.reshape(b, t, h, w, 3), "depth_raw": depth.reshape(b, t, h, w)}
 
     def batch(self, idx: Sequence[int] | np.ndarray) -> dict[str, np.ndarray]:
@@ -328,21 +348,95 @@ def split(n: int, seed: int = 0, val_fraction: float = 0.2) -> tuple[np.ndarray,
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
+def bucket_edges(lengths: Sequence[int] | np.ndarray, n_buckets: int, t_max: int,
+                 multiple: int = 8) -> list[int]:
+    """Ascending bucket edges (padded lengths) for episodes of ``lengths`` steps: at most
+    ``n_buckets`` edges, each a multiple of ``multiple`` or the longest length (always the
+    last), chosen
+    to minimise the padded steps ``sum_i edge(i)`` over the episodes (dynamic programming over
+    the candidate edges); ``n_buckets = 1`` is one bucket (no bucketing)."""
+    if not isinstance(n_buckets, int) or isinstance(n_buckets, bool) or not 1 <= n_buckets <= 64:
+        raise ValueError(f"t_buckets={n_buckets!r}: must be an integer in [1, 64]")
+    lens = np.asarray(lengths, np.int64)
+    if lens.size == 0 or lens.max() > t_max:
+        raise ValueError(f"bucket_edges: lengths must be non-empty and <= t_max={t_max}")
+    top = int(lens.max())  # the last edge: the longest episode (== t_max unless t_max was raised)
+    cand = sorted({c for c in range(multiple, top, multiple) if c >= lens.min()} | {top})
+    m = len(cand)
+    upto = np.searchsorted(np.sort(lens), cand, side="right")  # [m] episodes <= each candidate
+    # best[k][j]: fewest padded steps for the episodes <= cand[j] with k + 1 buckets, the last
+    # edge cand[j]; prev[k][j]: the edge index before it (-1: none)
+    inf = float("inf")
+    best = [[inf] * m for _ in range(n_buckets)]
+    prev = [[-1] * m for _ in range(n_buckets)]
+    for j in range(m):
+        best[0][j] = float(cand[j] * upto[j])
+    for k in range(1, n_buckets):
+        for j in range(m):
+            for i in range(j):
+                c = best[k - 1][i] + cand[j] * (upto[j] - upto[i])
+                if c < best[k][j]:
+                    best[k][j], prev[k][j] = c, i
+    k = min(range(n_buckets), key=lambda q: (best[q][m - 1], q))  # fewest buckets on ties
+    edges, j = [], m - 1
+    while j >= 0 and k >= 0:
+        edges.append(cand[j])
+        j, k = prev[k][j], k - 1
+    return edges[::-1]
+
+
+def bucket_groups(lengths: Sequence[int] | np.ndarray, edges: Sequence[int]) -> np.ndarray:
+    """[N] int64: the bucket of each episode, the first edge >= its length."""
+    g = np.searchsorted(np.asarray(edges), np.asarray(lengths, np.int64), side="left")
+    if (g >= len(edges)).any():
+        raise ValueError(f"bucket_groups: an episode is longer than the last edge {edges[-1]}")
+    return g.astype(np.int64)
+
+
 class Batcher:
     """Training batches of ``batch_size`` indices into ``0..n-1``.
 
     Epoch ``e`` uses ``np.random.default_rng([seed, e]).permutation(n)``; ``position`` is the
-    offset of the next batch in that permutation. ``state()`` / ``Batcher(..., epoch, position)``
-    resume exactly."""
+    offset of the next batch in that epoch's order. ``state()`` / ``Batcher(..., epoch,
+    position)`` resume exactly.
 
-    def __init__(self, n: int, batch_size: int, seed: int, epoch: int = 0, position: int = 0):
+    ``groups`` [n] (length buckets, :func:`bucket_groups`): epoch ``e``'s rng permutes each
+    group, cuts it into full batches, pools the groups' leftovers (ordered by group, so a pooled
+    batch mixes neighbouring buckets) into further batches, and shuffles the batch order. Every
+    batch but the pooled ones comes from one group; an epoch drops fewer than ``batch_size``
+    episodes, as without groups."""
+
+    def __init__(self, n: int, batch_size: int, seed: int, epoch: int = 0, position: int = 0,
+                 groups: np.ndarray | None = None):
         if not 1 <= batch_size <= n:
             raise ValueError(f"batch_size={batch_size}: must be in [1, {n}] (training episodes)")
+        if groups is not None and np.shape(groups) != (n,):
+            raise ValueError(f"Batcher: groups must have shape ({n},), got {np.shape(groups)}")
         self.n, self.batch_size, self.seed = n, batch_size, seed
         self.epoch, self.position = int(epoch), int(position)
+        self.groups = None if groups is None else np.asarray(groups, np.int64)
+        self._order: tuple[int, np.ndarray] | None = None  # (epoch, its order), cached
 
     def _perm(self, epoch: int) -> np.ndarray:
-        return np.random.default_rng([self.seed, epoch]).permutation(self.n)
+        if self._order is not None and self._order[0] == epoch:
+            return self._order[1]
+        rng = np.random.default_rng([self.seed, epoch])
+        if self.groups is None:
+            order = rng.permutation(self.n)
+        else:
+            b, full, rest = self.batch_size, [], []
+            for g in np.unique(self.groups):
+                members = rng.permutation(np.flatnonzero(self.groups == g))
+                k = len(members) // b * b
+                full += list(members[:k].reshape(-1, b))
+                rest.append(members[k:])
+            pooled = np.concatenate(rest)
+            k = len(pooled) // b * b
+            batches = full + list(pooled[:k].reshape(-1, b))
+            order = np.concatenate([batches[i] for i in rng.permutation(len(batches))]
+                                   + [pooled[k:]]).astype(np.int64)
+        self._order = (epoch, order)
+        return order
 
     def state(self) -> dict[str, int]:
         return {"epoch": self.epoch, "position": self.position}
@@ -356,7 +450,9 @@ class Batcher:
 
     def peek(self) -> np.ndarray:
         """The indices :meth:`next` will return, without advancing."""
-        return Batcher(self.n, self.batch_size, self.seed, self.epoch, self.position).next()
+        nxt = Batcher(self.n, self.batch_size, self.seed, self.epoch, self.position, self.groups)
+        nxt._order = self._order
+        return nxt.next()
 
 
 class Prefetcher:

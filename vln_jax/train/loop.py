@@ -33,6 +33,8 @@
 - SIGTERM (``timeout``, SLURM pre-emption; ``interrupt.StopOnSignal``) finishes the current
   step, checkpoints it and raises ``interrupt.TrainingStopped``: rerunning resumes there, no
   step lost or repeated (on several hosts every process must receive the signal);
+- ``t_buckets > 1``: batches drawn within length buckets and padded to their bucket's edge
+  (``data.bucket_edges``), not to the longest episode; each train record logs its ``t``;
 - without a progress bar (``progress=False``), about 20 plain progress lines per run
   (iteration, loss, accuracy, samples/s, elapsed, ETA) and every validation result;
 - ``out_dir/log.jsonl`` (one JSON object per training / validation record),
@@ -257,7 +259,7 @@ def check_checkpoint(saved: dict[str, Any], cfg: NavigatorConfig, vocab: dict[st
 
 # run settings a resumed run must share with the checkpoint's run (``iterations`` may grow)
 RESUME_KEYS: tuple[str, ...] = ("data_dir", "batch_size", "seed", "split", "val_fraction",
-                                "n_train", "n_val")
+                                "n_train", "n_val", "t_buckets")
 
 
 def check_resume(saved: dict[str, Any], current: dict[str, Any], path: str) -> None:
@@ -360,6 +362,7 @@ def train(
     render_batch: int = 256,
     frames: str = "auto",
     frame_memory_gib: float = 32.0,
+    t_buckets: int = 1,
 ) -> dict[str, Any]:
     """Train (or resume) a navigator run in ``out_dir``; see the module docstring.
 
@@ -369,7 +372,10 @@ def train(
     be divisible by their number. ``render_batch``: cameras per re-render call (native data).
     ``frames`` / ``frame_memory_gib`` (native data): hold the raw frames in host memory, or
     re-render each batch's frames when drawn (``shard_data.encode_native``); "auto" holds them
-    when they fit in ``frame_memory_gib`` GiB. Both give the same frames."""
+    when they fit in ``frame_memory_gib`` GiB. Both give the same frames. ``t_buckets``:
+    length buckets of the training episodes (``data.bucket_edges``): each batch is padded to
+    its bucket's edge instead of the longest episode (1: no buckets; each edge is one more
+    compile of the train step)."""
     t_setup = time.perf_counter()
     ocfg = OptimConfig() if optim_cfg is None else optim_cfg
     if split not in SPLITS:
@@ -441,6 +447,12 @@ def train(
     else:
         arrays = data_mod.encode_episodes(episodes, tok, cfg.vision, cfg.language.max_len, t_max)
     tr_arr, va_arr = arrays.take(train_idx), arrays.take(val_idx)
+    edges = data_mod.bucket_edges(tr_arr.lengths, t_buckets, tr_arr.t_max)
+    groups = data_mod.bucket_groups(tr_arr.lengths, edges) if len(edges) > 1 else None
+
+    def batch_t(idx: np.ndarray) -> int:  # the padded length of global batch idx
+        return tr_arr.t_max if groups is None else edges[int(groups[idx].max())]
+
     src = arrays.frames
     info["frames"] = {"source": "memory" if isinstance(src, data_mod.FrameRows) else "rerender",
                       "rows": len(src), "host_bytes": src.nbytes}
@@ -458,6 +470,7 @@ def train(
         "train": {"data_dir": os.path.abspath(data_dir), "iterations": iterations,
                   "batch_size": batch_size, "val_every": val_every, "ckpt_every": ckpt_every,
                   "seed": seed, "t_max": arrays.t_max, "split": split,
+                  "t_buckets": t_buckets, "bucket_edges": edges,
                   "val_fraction": val_fraction, "n_train": len(tr_arr), "n_val": len(va_arr),
                   "houses_train_val": n_houses, "n_truncated_instructions": arrays.num_truncated,
                   "devices": mesh.size, "processes": jax.process_count(), **info},
@@ -475,7 +488,7 @@ def train(
         with open(os.path.join(out_dir, "config.json"), "w") as f:
             json.dump(run_cfg, f, indent=2, sort_keys=True)
     start, best = 0, float("inf")
-    batcher = data_mod.Batcher(len(tr_arr), batch_size, seed)
+    batcher = data_mod.Batcher(len(tr_arr), batch_size, seed, groups=groups)
     path = checkpoint.latest(ckpt_dir) if os.path.isdir(ckpt_dir) else None
     if path is not None:
         # configs first: another preset / vocab is named before any array is read
@@ -484,7 +497,8 @@ def train(
         check_resume(saved_cfg.get("train", {}), run_cfg["train"], path)
         params, opt_state, saved_cfg, extra = checkpoint.load(path, params, opt_state)
         rng = jax.random.wrap_key_data(jnp.asarray(extra["rng"]))
-        batcher = data_mod.Batcher(len(tr_arr), batch_size, seed, extra["epoch"], extra["position"])
+        batcher = data_mod.Batcher(len(tr_arr), batch_size, seed, extra["epoch"], extra["position"],
+                                   groups)
         start, best = int(extra["iteration"]), float(extra["best_val_loss"])
         print(f"resumed from {path} at iteration {start}")
     params, opt_state = parallel.replicate((params, opt_state), mesh)
@@ -507,26 +521,29 @@ def train(
     val = None
     # the next batch's gather and transfer overlap this step (one process: multi-host
     # transfers stay on the main thread)
-    prefetch = data_mod.Prefetcher(lambda i: parallel.shard_batch(tr_arr.raw_batch(i), mesh),
-                                   enabled=jax.process_count() == 1)
+    prefetch = data_mod.Prefetcher(  # keyed by the global batch: every process pads to one T
+        lambda g: parallel.shard_batch(tr_arr.raw_batch(g[rows], batch_t(g)), mesh),
+        enabled=jax.process_count() == 1)
     say = print if lead and not progress else (lambda *_: None)  # plain lines without a bar
     every = max(1, (iterations - start) // 20)  # ~20 lines per run, and the first step
     todo = (f"iterations {start + 1}-{iterations}" if start < iterations else
             f"nothing to train (the checkpoint is at iteration {start} >= {iterations})")
+    if groups is not None:
+        todo += f"; length buckets {edges} ({np.bincount(groups).tolist()} episodes)"
     say(f"data ready in {time.perf_counter() - t_setup:.1f} s; {todo}")
     t_run, first_s = time.perf_counter(), 0.0
     with open(log_path if lead else os.devnull, "a") as logf, prefetch, StopOnSignal() as stop:
         for it in range(start + 1, iterations + 1):
             t0 = time.perf_counter()
-            idx = batcher.next()[rows]
-            nxt = batcher.peek()[rows] if it < iterations else None  # the batch after this one
-            b = prefetch.get(idx, nxt)  # raw frames on the devices
+            idx = batcher.next()  # [B] global
+            nxt = batcher.peek() if it < iterations else None  # the batch after this one
+            b = prefetch.get(idx, nxt)  # raw frames on the devices, this process's rows
             b = data_mod.prepare_batch(b, cfg.vision)  # raw frames -> inputs, on the device
             params, opt_state, st = train_step(params, opt_state, b, jax.random.fold_in(rng, it),
                                                cfg, ocfg)
             st = {k: float(v) for k, v in jax.device_get(st).items()}
             sps = batch_size / (time.perf_counter() - t0)
-            rec = {"kind": "train", "iter": it, **st, "samples_per_s": sps}
+            rec = {"kind": "train", "iter": it, **st, "samples_per_s": sps, "t": batch_t(idx)}
             recs.append(rec)
             logf.write(json.dumps(rec) + "\n")
             if bar is not None:
