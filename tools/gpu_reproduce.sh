@@ -7,7 +7,7 @@
 #   source tools/gpu_env.sh <commit> && bash tools/gpu_reproduce.sh "$OUT" [N] [ITERATIONS]
 # Environment (defaults in brackets): E [1000] evaluation episodes, BS [16] training batch,
 # NAV [paper] navigator preset, WORLD [paper] world preset (houses, 224x224 camera), GEN_B
-# [1024] generation batch, EVAL_B [256] evaluation batch, TRAIN_HOUSES [64], EVAL_HOUSES [16],
+# [1024] generation batch, EVAL_B [1024] evaluation batch (1000 episodes in one batch: 0.30 s per decision on an H100 vs 0.17 s at 256, so 2x faster per episode), TRAIN_HOUSES [64], EVAL_HOUSES [16],
 # TBUCKETS [1] length buckets for training (train_navigator --t-buckets; 3 pads 869 episodes
 # to 70 steps on average instead of 157, but compiles the step 3 times: worth it for long runs),
 # AGENTS [oracle forward random], GEN_ARGS [] config overrides for both datasets (e.g.
@@ -30,7 +30,7 @@ out=${1:?usage: gpu_reproduce.sh OUT [N] [ITERATIONS]}
 n=${2:-869}
 iters=${3:-300}
 E=${E:-1000} BS=${BS:-16} NAV=${NAV:-paper} WORLD=${WORLD:-paper} GEN_B=${GEN_B:-1024}
-EVAL_B=${EVAL_B:-256} TRAIN_HOUSES=${TRAIN_HOUSES:-64} EVAL_HOUSES=${EVAL_HOUSES:-16}
+EVAL_B=${EVAL_B:-1024} TRAIN_HOUSES=${TRAIN_HOUSES:-64} EVAL_HOUSES=${EVAL_HOUSES:-16}
 AGENTS=${AGENTS:-oracle forward random} WORK=${WORK:-/tmp/repro} STEPS=${STEPS:-gen train eval}
 TBUCKETS=${TBUCKETS:-1}
 mkdir -p "$out" "$WORK"
