@@ -3,7 +3,7 @@
     python -m experiments.ablation --out DIR [--tasks r2r,long_horizon]
         [--rows baseline,dagger,short_long,topological,combined] [--train-episodes 869]
         [--eval-episodes 1000] [--preset small|paper] [--world paper|small] [--iterations 300]
-        [--batch-size 16] [--lr LR] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
+        [--batch-size 16] [--t-buckets 1] [--lr LR] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
         [--dagger-train-steps 8] [--gen-batch 1024] [--eval-batch 256] [--train-houses 64]
         [--eval-houses 16] [--bank-episodes 256] [--policy auto|standing|PATH] [--dry-run]
         [-- generate_dataset config overrides, e.g. task.max_distance=2.5]
@@ -96,6 +96,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--world", default="paper", choices=("small", "paper"), help="world preset (camera)")
     ap.add_argument("--iterations", type=int, default=300, help="teacher-forced iterations")
     ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--t-buckets", type=int, default=1,
+                    help="teacher-forced training: length buckets (train_navigator --t-buckets)")
     ap.add_argument("--lr", type=float, default=None, help="AdamW lr of every training step (default: OptimConfig's)")
     ap.add_argument("--dagger-schedule", default="dagger", choices=("dagger", "alternating", "two_stage"),
                     help="on-policy schedule of the dagger / combined rows (from the teacher-forced checkpoint)")
@@ -117,7 +119,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     args.tasks = _csv(args.tasks, TASKS, "--tasks")
     args.rows = _csv(args.rows, ROWS, "--rows")
     for k in ("train_episodes", "eval_episodes", "iterations", "batch_size", "dagger_iterations",
-              "dagger_rollout_batch", "dagger_train_steps", "dagger_buffer", "gen_batch", "eval_batch",
+              "dagger_rollout_batch", "dagger_train_steps", "dagger_buffer", "gen_batch", "eval_batch", "t_buckets",
               "train_houses", "eval_houses", "bank_episodes"):
         if getattr(args, k) < 1:
             raise SystemExit(f"error: --{k.replace('_', '-')}={getattr(args, k)}: must be an integer >= 1")
@@ -151,7 +153,8 @@ def plan(args: argparse.Namespace) -> list[Step]:
                 steps.append(Step(f"{task}.{r}.train", (
                     "experiments.train_navigator", "--data", train_d, "--out", tf, "--preset", args.preset,
                     "--iterations", str(args.iterations), "--batch-size", str(args.batch_size),
-                    "--memory", spec.memory, *lr, "--no-progress"), keep=tf))
+                    "--t-buckets", str(args.t_buckets), "--memory", spec.memory, *lr, "--no-progress"),
+                    keep=tf))
             final = tf
             if spec.dagger:
                 final = os.path.join(w, f"{task}.{r}.dagger")
