@@ -7,7 +7,11 @@ os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 os.environ.setdefault("MUJOCO_GL", "disable")
 _cache = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _cache)
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+# every program goes to the cache, also the many sub-second ones (eager ops, small jits): after
+# each file's jax.clear_caches() (below) a file otherwise recompiles the small programs an earlier
+# file or the other xdist worker already compiled (~300 s of the suite's compile time is programs
+# under 1 s each; 12 small files in one process: 132 -> 124 s CPU with 0 instead of 0.5)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # Not used: XLA_FLAGS="--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 # cut compile time (tests/nav/test_env.py 87 -> 66 s) but changed float results, so the Pallas
 # renderer no longer equalled brute force bit for bit (4 tests failed). See NOTES.md.
@@ -16,7 +20,8 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
 def pytest_collection_modifyitems(config, items):  # noqa: ANN001, ANN201
