@@ -182,6 +182,12 @@ class LocomotionConfig:
     num_houses: int = 16  # pre-generated furnished houses (0 = flat floor only)
     house_seed: int = 1000  # houses use seeds house_seed .. house_seed + num_houses - 1
     starts_per_house: int = 256  # pre-sampled reachable free-floor start poses per house
+    # metres from a house start (the trunk centre) to every obstacle's footprint, at least: the
+    # Go2's rear knees reach 0.41 m from the trunk centre and starts have a random yaw, so on a
+    # plain free cell (geodesic.clearance, 0.3 m) 6% of starts put a knee or the head into a
+    # wall or a bed, and the first contact step throws the robot over (the furnished falls of
+    # the locomotion benchmark). Rounded up to whole grid cells beyond geodesic.clearance
+    start_clearance: float = 0.5
     flat_prob: float = 0.3  # fraction of envs on an empty (all masked) flat floor
     flat_spawn_radius: float = 2.0  # metres: flat-floor spawns are uniform in this square
     min_height: float = 0.15  # metres: trunk below this is a fall
@@ -193,6 +199,7 @@ class LocomotionConfig:
         _check_int(self, "num_houses", 0, 4096)
         _check_int(self, "house_seed", 0)
         _check_int(self, "starts_per_house", 1, 1_000_000)
+        _check_float(self, "start_clearance", 0.0, 2.0)
         _check_float(self, "flat_prob", 0.0, 1.0)
         _check_float(self, "flat_spawn_radius", 0.0, 100.0)
         _check_float(self, "min_height", 0.0, 0.5)

@@ -434,8 +434,17 @@ class JoystickEnv(Env):
         return {"state": state.astype(jnp.float32), "privileged_state": priv.astype(jnp.float32)}
 
 
+def start_open_cells(cfg: LocomotionConfig, geo) -> int:  # noqa: ANN001
+    """Free grid cells all around a start cell (``export.free_poses``' ``open_cells``) so that
+    the start is ``cfg.start_clearance`` m from obstacles: the grid's ``geo.clearance`` plus
+    whole cells."""
+    extra = (cfg.start_clearance - geo.clearance) / geo.cell_size
+    return max(0, int(np.ceil(extra - 1e-6)))
+
+
 def make_houses(cfg: LocomotionConfig, geodesic=None) -> Houses | None:  # noqa: ANN001
-    """Generate ``cfg.num_houses`` houses on the host with reachable start poses."""
+    """Generate ``cfg.num_houses`` houses on the host with reachable start poses on open floor
+    (``cfg.start_clearance`` m from every obstacle, so no start touches the house at any yaw)."""
     if cfg.num_houses == 0:
         return None
     from vln_jax.config import WorldConfig
@@ -445,6 +454,7 @@ def make_houses(cfg: LocomotionConfig, geodesic=None) -> Houses | None:  # noqa:
     wcfg = WorldConfig(scene=cfg.scene, physics=cfg.physics)
     if geodesic is not None:
         wcfg = WorldConfig(scene=cfg.scene, physics=cfg.physics, geodesic=geodesic)
+    open_cells = start_open_cells(cfg, wcfg.geodesic)
     boxes, starts = [], []
     for i in range(cfg.num_houses):
         seed = cfg.house_seed + i
@@ -452,7 +462,13 @@ def make_houses(cfg: LocomotionConfig, geodesic=None) -> Houses | None:  # noqa:
         b = physics.collision_boxes(house.to_arrays())
         boxes.append(jax.tree.map(np.asarray, b))
         starts.append(
-            free_poses(house, wcfg, cfg.starts_per_house, np.random.default_rng([seed, 11]))
+            free_poses(
+                house,
+                wcfg,
+                cfg.starts_per_house,
+                np.random.default_rng([seed, 11]),
+                open_cells=open_cells,
+            )
         )
     stacked = jax.tree.map(lambda *xs: np.stack(xs), *boxes)
     return Houses(stacked, np.stack(starts).astype(np.float32))

@@ -14,15 +14,30 @@ from vln_jax.world import catalog, robot
 from vln_jax.world.scene import House, generate_house
 
 
-def free_poses(house: House, cfg: WorldConfig, n: int, rng: np.random.Generator) -> np.ndarray:
-    """[n, 3] (x, y, yaw) on reachable free floor (occupancy grid of the geodesics)."""
+def free_poses(
+    house: House, cfg: WorldConfig, n: int, rng: np.random.Generator, open_cells: int = 0
+) -> np.ndarray:
+    """[n, 3] (x, y, yaw) on reachable free floor (occupancy grid of the geodesics).
+
+    ``open_cells`` > 0 keeps only cells whose (2 open_cells + 1)^2 neighbourhood is reachable
+    too (``geodesic.open_floor``): about ``clearance + open_cells * cell_size`` metres from every
+    obstacle instead of ``clearance``. A free cell is only 0.3 m from obstacles while the Go2's
+    rear knees reach 0.41 m from its trunk centre, so a robot placed at a random yaw on any free
+    cell can start inside a wall or a bed. Raises ValueError if no cell is left.
+    """
     from vln_jax.world.scene import reachability_report
 
     reach, _, _ = reachability_report(house, cfg.geodesic)
-    from vln_jax.world.geodesic import grid_origin
+    from vln_jax.world.geodesic import grid_origin, open_floor
 
     origin = np.asarray(grid_origin(house.to_arrays(), cfg.geodesic))
+    if open_cells > 0:
+        reach = open_floor(reach, open_cells)
     cells = np.argwhere(reach)
+    if len(cells) == 0:
+        raise ValueError(
+            f"house {house.seed}: no reachable cell with {open_cells} free cells all around"
+        )
     pick = cells[rng.integers(len(cells), size=n)]
     xy = origin + (pick + 0.5) * cfg.geodesic.cell_size
     yaw = rng.uniform(-np.pi, np.pi, size=n)
