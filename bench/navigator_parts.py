@@ -23,7 +23,8 @@ The loss of each part is the sum of its outputs (so the backward pass starts fro
 costs nothing next to the part. The optimiser update and the masked cross-entropy are left out.
 Per row: milliseconds (median of ``--reps``), analytic model FLOPs of the part (train = 3 x
 forward), achieved TFLOP/s and MFU against the dense peak of the precision, and for JAX the
-compile time. Each implementation runs in its own subprocess (an empty GPU each). JSON:
+compile time. Each implementation runs in its own subprocess (no memory pool or compiled graph of another
+implementation beside it). JSON, rewritten after each implementation:
 ``bench/results/navigator_parts_<device>.json``; the table gives each part's share of the sum
 and JAX's speed-up over each PyTorch variant per part.
 """
@@ -109,8 +110,9 @@ def _jax_parts(cfg: Any, batch: int, steps: int, precision: str, reps: int, warm
     lang = jax.random.normal(k[4], (batch, L, H), jnp.float32)  # [B, L, H]
     vis = jax.random.normal(k[5], (batch, steps, H), jnp.float32)  # [B, T, H]
 
-    def vision(p):  # -> [B*T, H]
-        return navigator.visual_tokens(navigator.compute_params(p, cfg), rgb, depth, cfg)
+    def vision(p):  # -> [B*T, H], with the visual dropout of training (as torch's train mode)
+        return navigator.visual_tokens(navigator.compute_params(p, cfg), rgb, depth, cfg,
+                                       deterministic=False, key=k[5])
 
     def language(p):  # -> [B, L, H]
         p = navigator.compute_params(p, cfg)
@@ -272,6 +274,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--_impl", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     impls = [i for i in args.impls.split(",") if i]
+    if not impls:
+        ap.error(f"--impls: name one or more of {IMPLS}")
     for i in impls:
         if i not in IMPLS:
             ap.error(f"--impls {i!r}: accepted {list(IMPLS)}")
@@ -297,6 +301,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     peak = peak_flops(info["device_kind"], args.precision)
     rows: list[dict[str, Any]] = []
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def payload() -> dict[str, Any]:
+        finish_rows(rows, cfg, args.batch, args.steps, peak)
+        return {
+            "config": {"preset": args.preset, "batch": args.batch, "steps": args.steps,
+                       "precision": args.precision, "impls": impls, "parts": list(names),
+                       "reps": args.reps, "warmup": args.warmup, "peak_flops": peak,
+                       "part_forward_flops": part_flops(cfg, args.batch, args.steps)},
+            "rows": rows, "speedups": speedups(rows),
+            "notes": ("each part alone (see bench/navigator_parts.py): loss = sum of the part's "
+                      "outputs; optimiser and cross-entropy left out; FLOPs analytic (matmul / "
+                      "conv only, train = 3 x forward); compile_s = compile (JAX) or first call "
+                      "(torch); share = the part's time over its implementation's sum, per mode"),
+        }
+
     for impl in impls:
         cmd = [sys.executable, "-m", "bench.navigator_parts", "--_impl", impl, "--preset",
                args.preset, "--batch", str(args.batch), "--steps", str(args.steps),
@@ -315,29 +334,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             tail = (out.stderr or out.stdout)[-600:]
             rows.append({"impl": impl, "status": "oom" if _is_oom(Exception(tail)) else "error",
                          "error": f"exit {out.returncode}: {tail}"})
-    finish_rows(rows, cfg, args.batch, args.steps, peak)
-    payload = {
-        "config": {"preset": args.preset, "batch": args.batch, "steps": args.steps,
-                   "precision": args.precision, "impls": impls, "reps": args.reps,
-                   "warmup": args.warmup, "peak_flops": peak,
-                   "part_forward_flops": part_flops(cfg, args.batch, args.steps)},
-        "rows": rows, "speedups": speedups(rows),
-        "notes": ("each part alone (see bench/navigator_parts.py): loss = sum of the part's "
-                  "outputs; optimiser and cross-entropy left out; FLOPs analytic (matmul / "
-                  "conv only, train = 3 x forward); compile_s = compile (JAX) or first call "
-                  "(torch); share = the part's time over its implementation's sum, per mode"),
-    }
-    write_result("navigator_parts", payload, args.out)
+        result = payload()
+        write_result("navigator_parts", result, args.out)  # after every implementation
     print_table([r for r in rows if "s" in r], COLS,
                 f"navigator parts ({args.preset}, B={args.batch}, T={args.steps}, "
                 f"{args.precision}, {info['device_kind']})")
-    if payload["speedups"]:
-        print_table(payload["speedups"], ("part", "mode", "jax_over_torch_eager",
+    if result["speedups"]:
+        print_table(result["speedups"], ("part", "mode", "jax_over_torch_eager",
                                           "jax_over_torch_compile"), "JAX speed-up per part")
     bad = [r for r in rows if r.get("status") != "ok"]
     for r in bad:
         print(f"{r['impl']}: {r['status']}: {r.get('error', '')[:300]}")
-    return payload
+    return result
 
 
 if __name__ == "__main__":

@@ -123,6 +123,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
               "train_houses", "eval_houses", "bank_episodes"):
         if getattr(args, k) < 1:
             raise SystemExit(f"error: --{k.replace('_', '-')}={getattr(args, k)}: must be an integer >= 1")
+    if args.t_buckets > 64:
+        raise SystemExit(f"error: --t-buckets={args.t_buckets}: must be an integer in [1, 64]")
     args.work = args.work or os.path.join(args.out, "work")
     return args
 

@@ -205,8 +205,15 @@ def pipeline(args: argparse.Namespace, timings: dict) -> dict:
         timings[name] = time.perf_counter() - t0
     t0 = time.perf_counter()
     run_dir = os.path.join(args.out, "navigator")
-    res = loop.train(navigator.preset("small"), os.path.join(args.out, "dataset"), run_dir,
-                     iterations=args.iterations, batch_size=4, val_every=10, ckpt_every=10, seed=0)
+    from vln_jax.train.interrupt import TrainingStopped
+
+    try:
+        res = loop.train(navigator.preset("small"), os.path.join(args.out, "dataset"), run_dir,
+                         iterations=args.iterations, batch_size=4, val_every=10, ckpt_every=10,
+                         seed=0)
+    except TrainingStopped as e:  # SIGTERM: checkpointed; make demo again resumes there
+        print(e)
+        sys.exit(e.exit_code)
     out["navigator"] = {"run": run_dir, "val": res.get("val")}
     timings["train_navigator"] = time.perf_counter() - t0
     rows = {}

@@ -22,7 +22,7 @@ for s in $suites; do
                   --houses 16 --physics-decisions 2 --out "$out" ;;
     navigator)  timeout ${T_navigator:-140} python -m experiments.benchmark navigator --preset paper --batches ${B_navigator:-2,16} --steps 64 \
                   --precision tf32 --impls ${NAV_IMPLS:-jax,torch_eager,torch_compile} --reps 5 --warmup 2 --budget-s ${NAV_BUDGET:-90} --grace-s ${NAV_GRACE:-40} --out "$out" ;;
-    navigator_parts) timeout ${T_navigator_parts:-300} python -m experiments.benchmark navigator_parts --preset paper \
+    navigator_parts) timeout ${T_navigator_parts:-430} python -m experiments.benchmark navigator_parts --preset paper \
                   --batch ${B_navigator_parts:-32} --steps 64 --precision tf32 --impls ${NAV_IMPLS:-jax,torch_eager} \
                   --reps 5 --warmup 2 --timeout-s 200 --out "$out" ;;
     eval)       timeout ${T_eval:-240} python -m experiments.benchmark eval --batches ${B_eval:-256,1024} --decisions 4 --reps 1 \

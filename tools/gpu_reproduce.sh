@@ -15,8 +15,9 @@
 # are re-rendered from them). Logs, stats, the training run's plots / config and every
 # evaluation report go under OUT; a summary of the headline numbers is printed at the end.
 # DEADLINE_S []: seconds this script may run (e.g. 540 in a 600 s call). Each part then runs
-# under `timeout`: SIGTERM 60 s before the part's share ends (training checkpoints the step in
-# flight and stops; a rerun resumes there), SIGKILL at its end, 20 s kept for packing.
+# under `timeout --preserve-status`: SIGTERM GRACE_S [120] s before the part's share ends
+# (training checkpoints the step in flight and exits 143; a rerun resumes there), SIGKILL at
+# its end (137), 20 s kept for packing.
 # The generated shards (a few MB: poses and labels, frames are re-rendered) are copied to
 # OUT/datasets with their .done markers, so a later call can carry them and skip generation:
 # WORK=<carried copy> STEPS="train eval".
@@ -34,7 +35,10 @@ EVAL_B=${EVAL_B:-1024} TRAIN_HOUSES=${TRAIN_HOUSES:-64} EVAL_HOUSES=${EVAL_HOUSE
 AGENTS=${AGENTS:-oracle forward random} WORK=${WORK:-/tmp/repro} STEPS=${STEPS:-gen train eval}
 TBUCKETS=${TBUCKETS:-1}
 mkdir -p "$out" "$WORK"
-t_script=$(date +%s)
+t_script=$(date +%s) GRACE_S=${GRACE_S:-120}
+for v in DEADLINE_S GRACE_S; do
+  if [ -n "${!v:-}" ] && ! [[ ${!v} =~ ^[0-9]+$ ]]; then echo "$v=${!v}: must be whole seconds"; exit 2; fi
+done
 train=$WORK/train_$n unseen=$WORK/unseen_$E run=$WORK/nav_${NAV}_$n
 
 wants() { [[ " $STEPS " == *" $1 "* ]]; }  # wants PART: is PART in STEPS
@@ -47,12 +51,15 @@ step() {  # step NAME CMD...: run CMD with its log in OUT/NAME.log; print rc, se
   local limit=()
   if [ -n "${DEADLINE_S:-}" ]; then  # this part's share: what is left, less 20 s for packing
     local left=$(( t_script + DEADLINE_S - t0 - 20 ))
-    if [ $left -lt 90 ]; then echo "$name: skipped, ${left} s left of DEADLINE_S=$DEADLINE_S"; return 1; fi
-    limit=(timeout -s TERM -k 60 $(( left - 60 )))
+    if [ $left -lt $(( GRACE_S + 30 )) ]; then echo "$name: skipped, ${left} s left of DEADLINE_S=$DEADLINE_S"; return 1; fi
+    limit=(timeout --preserve-status -s TERM -k "$GRACE_S" $(( left - GRACE_S )))
   fi
   "${limit[@]}" "$@" > "$out/$name.log" 2>&1
   local rc=$?
-  echo "$name rc=$rc $(( $(date +%s) - t0 )) s"
+  local why=""
+  [ $rc -eq 143 ] && why=" (stopped by SIGTERM; a rerun resumes)"
+  [ $rc -eq 137 ] && why=" (killed)"
+  echo "$name rc=$rc$why $(( $(date +%s) - t0 )) s"
   tail -3 "$out/$name.log"
   [ $rc -eq 0 ] && touch "$WORK/.done_$name"
   return $rc
@@ -80,7 +87,7 @@ if wants train; then
   done
 fi
 wants eval || exit 0
-if [ -d "$run/checkpoints" ]; then
+if [ -e "$WORK/.done_train" ]; then  # a stopped run's checkpoint is not the trained navigator
   step eval_navigator python -m experiments.evaluate --checkpoint "$run" --data "$unseen" --split unseen \
     --episodes "$E" --batch "$EVAL_B" --out "$out/eval_navigator" --videos 1 --maps 2 --no-progress
 fi

@@ -52,10 +52,10 @@ def test_each_implementation_times_every_part(monkeypatch):
         assert all(r["impl"] == impl and r["s"] > 0 and r["compile_s"] > 0 for r in rows)
 
 
-def test_bad_arguments_are_named():
-    with pytest.raises(SystemExit):
-        parts.main(["--impls", "jax,tensorflow"])
-    with pytest.raises(SystemExit):
-        parts.main(["--batch", "0"])
-    with pytest.raises(SystemExit):
-        parts.main(["--parts", "vision,optimiser"])
+def test_bad_arguments_are_named(capsys):
+    for argv, msg in ((["--impls", "jax,tensorflow"], "--impls 'tensorflow': accepted"),
+                      (["--batch", "0"], "--batch, --steps and --reps must be >= 1"),
+                      (["--parts", "vision,optimiser"], "--parts 'optimiser': accepted")):
+        with pytest.raises(SystemExit):
+            parts.main(argv)
+        assert msg in capsys.readouterr().err

@@ -57,6 +57,15 @@ def test_bucketed_batcher_draws_within_buckets_covers_an_epoch_and_resumes():
     d = data_mod.Batcher(53, 4, 7, **c.state(), groups=groups)
     assert np.array_equal(d.peek(), d.next())
     assert all(np.array_equal(x, y) for x, y in zip(epochs[0][6:], [d.next() for _ in range(7)], strict=True))
+    # an episode of every bucket is trained on about as often as any other (the epoch's
+    # dropped leftovers are a random pick, not always the last bucket's)
+    groups = np.r_[np.zeros(40, int), np.ones(30, int), np.full(20, 2)]  # leftovers 8, 14, 4 at B=16
+    e = data_mod.Batcher(90, 16, seed=1, groups=groups)
+    seen = np.zeros(90)
+    for _ in range(300 * (90 // 16)):
+        seen[e.next()] += 1
+    cover = [seen[groups == g].mean() / 300 for g in range(3)]
+    assert min(cover) > 0.85 and max(cover) - min(cover) < 0.05, cover
     with pytest.raises(ValueError, match=r"groups must have shape \(53,\)"):
         data_mod.Batcher(53, 4, 7, groups=groups[:10])
 

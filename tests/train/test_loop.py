@@ -95,45 +95,43 @@ def test_resume_matches_uninterrupted(dataset, tmp_path):
         train(CFG, dataset, part_dir, iterations=6, **{**KW, "batch_size": 1})
 
 
-def test_sigterm_checkpoints_the_step_and_a_rerun_resumes(dataset, tmp_path, capsys):
-    """SIGTERM mid-run: the step in flight finishes and is checkpointed, TrainingStopped names
-    it (exit code 143); the rerun resumes there, every iteration logged exactly once."""
+def test_sigterm_checkpoints_the_step_and_a_rerun_resumes(dataset, tmp_path, capsys, monkeypatch):
+    """A real SIGTERM during step 2 (sent by the step itself): the step finishes and is
+    checkpointed, TrainingStopped names it (exit code 143), the previous handler is back; the
+    rerun resumes at step 3, every iteration logged exactly once."""
     import signal
-    import threading
-    import time
 
+    from vln_jax.train import loop
     from vln_jax.train.interrupt import TrainingStopped
 
     run = str(tmp_path / "term")
-    log = os.path.join(run, "log.jsonl")
+    calls, real_step = [], loop.train_step
 
-    def kill_after_first_step() -> None:  # the loop's log gets its first train line
-        t_end = time.time() + 300
-        while time.time() < t_end:
-            if os.path.exists(log) and '"kind": "train"' in open(log).read():
-                os.kill(os.getpid(), signal.SIGTERM)
-                return
-            time.sleep(0.005)
+    def step_that_gets_killed(*a, **k):  # noqa: ANN002, ANN003, ANN202
+        calls.append(1)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)  # handled between bytecodes, mid-step
+        return real_step(*a, **k)
 
-    killer = threading.Thread(target=kill_after_first_step, daemon=True)
-    killer.start()
+    before = signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(loop, "train_step", step_that_gets_killed)
     with pytest.raises(TrainingStopped) as info:
         train(CFG, dataset, run, iterations=60, **{**KW, "ckpt_every": 1000})
-    killer.join()
+    monkeypatch.undo()
     k = info.value.iteration
-    assert 1 <= k < 60 and info.value.exit_code == 128 + signal.SIGTERM
-    assert info.value.checkpoint.endswith(f"ckpt_{k:08d}") and os.path.isdir(info.value.checkpoint)
-    assert f"stopped by SIGTERM after iteration {k}" in str(info.value)
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is gone again
+    assert k == 2 and len(calls) == 2 and info.value.exit_code == 128 + signal.SIGTERM
+    assert info.value.checkpoint.endswith("ckpt_00000002") and os.path.isdir(info.value.checkpoint)
+    assert "stopped by SIGTERM after iteration 2" in str(info.value)
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler is gone again
     out = capsys.readouterr().out
     assert "train 1/60: loss" in out and "includes its compile" in out and "data ready in" in out
 
-    resumed = train(CFG, dataset, run, iterations=k + 2, **KW)
-    assert [r["iter"] for r in resumed["history"]] == list(range(1, k + 3))
-    with open(log) as f:
+    resumed = train(CFG, dataset, run, iterations=4, **KW)
+    assert [r["iter"] for r in resumed["history"]] == [1, 2, 3, 4]
+    with open(os.path.join(run, "log.jsonl")) as f:
         logged = [json.loads(ln)["iter"] for ln in f if '"kind": "train"' in ln]
-    assert logged == list(range(1, k + 3))  # none lost, none twice
-    assert f"resumed from {info.value.checkpoint} at iteration {k}" in capsys.readouterr().out
+    assert logged == [1, 2, 3, 4]  # none lost, none twice
+    assert f"resumed from {info.value.checkpoint} at iteration 2" in capsys.readouterr().out
 
 
 def test_house_split_action_plot_and_refused_checkpoints(dataset, tmp_path):

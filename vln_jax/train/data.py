@@ -400,11 +400,12 @@ class Batcher:
     offset of the next batch in that epoch's order. ``state()`` / ``Batcher(..., epoch,
     position)`` resume exactly.
 
-    ``groups`` [n] (length buckets, :func:`bucket_groups`): epoch ``e``'s rng permutes each
-    group, cuts it into full batches, pools the groups' leftovers (ordered by group, so a pooled
-    batch mixes neighbouring buckets) into further batches, and shuffles the batch order. Every
-    batch but the pooled ones comes from one group; an epoch drops fewer than ``batch_size``
-    episodes, as without groups."""
+    ``groups`` [n] (length buckets, :func:`bucket_groups`): epoch ``e``'s rng
+    drops ``n % batch_size`` episodes drawn uniformly (as without groups: each episode equally
+    likely), permutes each group's rest, cuts it into full batches, pools the groups' leftovers
+    (a whole number of batches, in group order, so a pooled batch mixes neighbouring buckets)
+    into further batches, and shuffles the batch order. Every batch but the pooled ones comes
+    from one group."""
 
     def __init__(self, n: int, batch_size: int, seed: int, epoch: int = 0, position: int = 0,
                  groups: np.ndarray | None = None):
@@ -424,17 +425,22 @@ class Batcher:
         if self.groups is None:
             order = rng.permutation(self.n)
         else:
-            b, full, rest = self.batch_size, [], []
+            # the epoch's dropped tail first: n % B episodes, each equally likely (dropping the
+            # last leftovers would drop the same bucket's every epoch); the pooled leftovers of
+            # the rest then fill whole batches, in group order (a pooled batch mixes neighbours)
+            b = self.batch_size
+            perm = rng.permutation(self.n)
+            dropped, kept = perm[:self.n % b], np.zeros(self.n, bool)
+            kept[perm[self.n % b:]] = True
+            full, rest = [], []
             for g in np.unique(self.groups):
-                members = rng.permutation(np.flatnonzero(self.groups == g))
+                members = rng.permutation(np.flatnonzero((self.groups == g) & kept))
                 k = len(members) // b * b
                 full += list(members[:k].reshape(-1, b))
                 rest.append(members[k:])
-            pooled = np.concatenate(rest)
-            k = len(pooled) // b * b
-            batches = full + list(pooled[:k].reshape(-1, b))
+            batches = full + list(np.concatenate(rest).reshape(-1, b))
             order = np.concatenate([batches[i] for i in rng.permutation(len(batches))]
-                                   + [pooled[k:]]).astype(np.int64)
+                                   + [dropped]).astype(np.int64)
         self._order = (epoch, order)
         return order
 

@@ -31,8 +31,9 @@
   checkpoint of another navigator config (preset) or trained with another vocab is refused
   with a ``CheckpointError`` naming what differs (checked before any array is read);
 - SIGTERM (``timeout``, SLURM pre-emption; ``interrupt.StopOnSignal``) finishes the current
-  step, checkpoints it and raises ``interrupt.TrainingStopped``: rerunning resumes there, no
-  step lost or repeated (on several hosts every process must receive the signal);
+  step, checkpoints it at once (skipping that step's validation, if due) and raises
+  ``interrupt.TrainingStopped``: rerunning resumes there, no step lost or repeated; on several
+  hosts the processes agree after every step, so one signalled process stops them all;
 - ``t_buckets > 1``: batches drawn within length buckets and padded to their bucket's edge
   (``data.bucket_edges``), not to the longest episode; each train record logs its ``t``;
 - without a progress bar (``progress=False``), about 20 plain progress lines per run
@@ -57,6 +58,7 @@ import functools
 import hashlib
 import json
 import os
+import signal
 import time
 from typing import Any
 
@@ -259,14 +261,18 @@ def check_checkpoint(saved: dict[str, Any], cfg: NavigatorConfig, vocab: dict[st
 
 # run settings a resumed run must share with the checkpoint's run (``iterations`` may grow)
 RESUME_KEYS: tuple[str, ...] = ("data_dir", "batch_size", "seed", "split", "val_fraction",
-                                "n_train", "n_val", "t_buckets")
+                                "n_train", "n_val", "t_buckets", "t_max")
+# the value a key had in checkpoints written before it was recorded
+RESUME_DEFAULTS: dict[str, Any] = {"t_buckets": 1}
 
 
 def check_resume(saved: dict[str, Any], current: dict[str, Any], path: str) -> None:
     """Refuse to resume ``path`` with other data, split, batch size or seed: the loss curve would
     no longer continue the same run. ``saved`` / ``current`` are the ``train`` sections."""
-    diff = [f"{k}: checkpoint {saved[k]!r}, now {current.get(k)!r}"
-            for k in RESUME_KEYS if k in saved and saved[k] != current.get(k)]
+    old = {k: saved.get(k, RESUME_DEFAULTS.get(k)) for k in RESUME_KEYS
+           if k in saved or k in RESUME_DEFAULTS}
+    diff = [f"{k}: checkpoint {v!r}, now {current.get(k)!r}"
+            for k, v in old.items() if v != current.get(k)]
     if diff:
         raise checkpoint.CheckpointError(
             f"{path}: cannot resume with other run settings ({'; '.join(diff)}); "
@@ -331,16 +337,27 @@ def _install_vocab(src: str, dst: str) -> None:
 
 
 def _progress_line(it: int, start: int, iterations: int, st: dict[str, float], sps: float,
-                   elapsed: float, first_s: float) -> str:
+                   elapsed: float, compile_s: float, n_compiled: int) -> str:
     """One plain progress line (runs without a progress bar, e.g. logs of batch jobs):
     iteration, loss, accuracy, this step's speed, time since the loop began and the ETA at
-    the mean speed of the steps after the first (``first_s``: the first, with its compile)."""
+    the mean speed of the steps that compiled nothing (``n_compiled`` steps, ``compile_s`` s:
+    the first step of each padded length T, with its compile)."""
     line = (f"train {it}/{iterations}: loss {st['loss']:.4f} accuracy {st['accuracy']:.3f} "
             f"{sps:.1f} samples/s, {elapsed:.0f} s elapsed")
-    if it == start + 1:
+    if it - start <= n_compiled:
         return line + " (the first step includes its compile)"
-    eta = (elapsed - first_s) / (it - start - 1) * (iterations - it)
+    eta = (elapsed - compile_s) / (it - start - n_compiled) * (iterations - it)
     return line + f", eta {eta:.0f} s"
+
+
+def _agreed(flag: bool) -> bool:
+    """``flag`` of any process (one process: itself): every process stops after the same step,
+    whichever received the signal, so none waits in a collective the others left."""
+    if jax.process_count() == 1:
+        return flag
+    from jax.experimental import multihost_utils
+
+    return bool(np.asarray(multihost_utils.process_allgather(np.int32(flag))).any())
 
 
 def train(
@@ -377,6 +394,7 @@ def train(
     its bucket's edge instead of the longest episode (1: no buckets; each edge is one more
     compile of the train step)."""
     t_setup = time.perf_counter()
+    data_mod.bucket_edges([1], t_buckets, 1)  # a bad t_buckets is named before any data loads
     ocfg = OptimConfig() if optim_cfg is None else optim_cfg
     if split not in SPLITS:
         raise ValueError(f"split={split!r}: accepted values are {list(SPLITS)}")
@@ -447,7 +465,7 @@ def train(
     else:
         arrays = data_mod.encode_episodes(episodes, tok, cfg.vision, cfg.language.max_len, t_max)
     tr_arr, va_arr = arrays.take(train_idx), arrays.take(val_idx)
-    edges = data_mod.bucket_edges(tr_arr.lengths, t_buckets, tr_arr.t_max)
+    edges = data_mod.bucket_edges(tr_arr.lengths, t_buckets, tr_arr.t_max)  # padded lengths
     groups = data_mod.bucket_groups(tr_arr.lengths, edges) if len(edges) > 1 else None
 
     def batch_t(idx: np.ndarray) -> int:  # the padded length of global batch idx
@@ -470,7 +488,8 @@ def train(
         "train": {"data_dir": os.path.abspath(data_dir), "iterations": iterations,
                   "batch_size": batch_size, "val_every": val_every, "ckpt_every": ckpt_every,
                   "seed": seed, "t_max": arrays.t_max, "split": split,
-                  "t_buckets": t_buckets, "bucket_edges": edges,
+                  "t_buckets": t_buckets,
+                  "bucket_edges": edges if groups is not None else [arrays.t_max],
                   "val_fraction": val_fraction, "n_train": len(tr_arr), "n_val": len(va_arr),
                   "houses_train_val": n_houses, "n_truncated_instructions": arrays.num_truncated,
                   "devices": mesh.size, "processes": jax.process_count(), **info},
@@ -531,7 +550,7 @@ def train(
     if groups is not None:
         todo += f"; length buckets {edges} ({np.bincount(groups).tolist()} episodes)"
     say(f"data ready in {time.perf_counter() - t_setup:.1f} s; {todo}")
-    t_run, first_s = time.perf_counter(), 0.0
+    t_run, compile_s, compiled_t = time.perf_counter(), 0.0, set()  # steps that compiled
     with open(log_path if lead else os.devnull, "a") as logf, prefetch, StopOnSignal() as stop:
         for it in range(start + 1, iterations + 1):
             t0 = time.perf_counter()
@@ -543,17 +562,23 @@ def train(
                                                cfg, ocfg)
             st = {k: float(v) for k, v in jax.device_get(st).items()}
             sps = batch_size / (time.perf_counter() - t0)
-            rec = {"kind": "train", "iter": it, **st, "samples_per_s": sps, "t": batch_t(idx)}
+            t_b = batch_t(idx)
+            rec = {"kind": "train", "iter": it, **st, "samples_per_s": sps, "t": t_b}
             recs.append(rec)
             logf.write(json.dumps(rec) + "\n")
+            logf.flush()  # progress visible to tail -f / watchers
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{st['loss']:.4f}", acc=f"{st['accuracy']:.3f}",
                                 sps=f"{sps:.1f}")
-            elapsed = time.perf_counter() - t_run
-            first_s = elapsed if it == start + 1 else first_s
+            if t_b not in compiled_t:  # this step compiled the program for its T
+                compiled_t.add(t_b)
+                compile_s += time.perf_counter() - t0
             if it == start + 1 or (it - start) % every == 0 or it == iterations:
-                say(_progress_line(it, start, iterations, st, sps, elapsed, first_s))
+                say(_progress_line(it, start, iterations, st, sps, time.perf_counter() - t_run,
+                                   compile_s, len(compiled_t)))
+            if _agreed(stop.requested) and it < iterations:  # SIGTERM: keep this step, stop
+                raise TrainingStopped(it, save(it), stop.signum or signal.SIGTERM)
             if it % val_every == 0 or it == iterations:
                 val = evaluate(params, va_arr, batch_size, cfg, mesh)
                 vrec = {"kind": "val", "iter": it, "loss": val["loss"], "accuracy": val["accuracy"]}
@@ -563,13 +588,9 @@ def train(
                 if val["loss"] < best:
                     best = val["loss"]
                     save(it, tag="best")
-            saved = None
-            if it % ckpt_every == 0 or it == iterations:
-                logf.flush()
-                saved = save(it)
-            if stop.requested and it < iterations:  # SIGTERM: keep this step, then stop
-                logf.flush()
-                raise TrainingStopped(it, saved or save(it), stop.signum)
+            saved = save(it) if it % ckpt_every == 0 or it == iterations else None
+            if _agreed(stop.requested) and it < iterations:  # signalled during validation / save
+                raise TrainingStopped(it, saved or save(it), stop.signum or signal.SIGTERM)
     if bar is not None:
         bar.close()
 
