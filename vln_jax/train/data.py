@@ -348,15 +348,19 @@ def split(n: int, seed: int = 0, val_fraction: float = 0.2) -> tuple[np.ndarray,
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
+def check_t_buckets(n_buckets: Any) -> None:
+    """Raise ``ValueError`` naming ``t_buckets`` unless it is an integer in [1, 64]."""
+    if not isinstance(n_buckets, int) or isinstance(n_buckets, bool) or not 1 <= n_buckets <= 64:
+        raise ValueError(f"t_buckets={n_buckets!r}: must be an integer in [1, 64]")
+
+
 def bucket_edges(lengths: Sequence[int] | np.ndarray, n_buckets: int, t_max: int,
                  multiple: int = 8) -> list[int]:
     """Ascending bucket edges (padded lengths) for episodes of ``lengths`` steps: at most
     ``n_buckets`` edges, each a multiple of ``multiple`` or the longest length (always the
-    last), chosen
-    to minimise the padded steps ``sum_i edge(i)`` over the episodes (dynamic programming over
-    the candidate edges); ``n_buckets = 1`` is one bucket (no bucketing)."""
-    if not isinstance(n_buckets, int) or isinstance(n_buckets, bool) or not 1 <= n_buckets <= 64:
-        raise ValueError(f"t_buckets={n_buckets!r}: must be an integer in [1, 64]")
+    last), chosen to minimise the padded steps ``sum_i edge(i)`` over the episodes (dynamic
+    programming over the candidate edges); ``n_buckets = 1`` is one bucket (no bucketing)."""
+    check_t_buckets(n_buckets)
     lens = np.asarray(lengths, np.int64)
     if lens.size == 0 or lens.max() > t_max:
         raise ValueError(f"bucket_edges: lengths must be non-empty and <= t_max={t_max}")

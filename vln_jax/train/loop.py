@@ -394,7 +394,7 @@ def train(
     its bucket's edge instead of the longest episode (1: no buckets; each edge is one more
     compile of the train step)."""
     t_setup = time.perf_counter()
-    data_mod.bucket_edges([1], t_buckets, 1)  # a bad t_buckets is named before any data loads
+    data_mod.check_t_buckets(t_buckets)  # named before any data loads
     ocfg = OptimConfig() if optim_cfg is None else optim_cfg
     if split not in SPLITS:
         raise ValueError(f"split={split!r}: accepted values are {list(SPLITS)}")
@@ -551,6 +551,11 @@ def train(
         todo += f"; length buckets {edges} ({np.bincount(groups).tolist()} episodes)"
     say(f"data ready in {time.perf_counter() - t_setup:.1f} s; {todo}")
     t_run, compile_s, compiled_t = time.perf_counter(), 0.0, set()  # steps that compiled
+
+    def stop_if_signalled(it: int, saved: str | None = None) -> None:
+        """SIGTERM on any process: keep step ``it`` (its checkpoint) and stop every process."""
+        if _agreed(stop.requested) and it < iterations:
+            raise TrainingStopped(it, saved or save(it), stop.signum or signal.SIGTERM)
     with open(log_path if lead else os.devnull, "a") as logf, prefetch, StopOnSignal() as stop:
         for it in range(start + 1, iterations + 1):
             t0 = time.perf_counter()
@@ -577,8 +582,7 @@ def train(
             if it == start + 1 or (it - start) % every == 0 or it == iterations:
                 say(_progress_line(it, start, iterations, st, sps, time.perf_counter() - t_run,
                                    compile_s, len(compiled_t)))
-            if _agreed(stop.requested) and it < iterations:  # SIGTERM: keep this step, stop
-                raise TrainingStopped(it, save(it), stop.signum or signal.SIGTERM)
+            stop_if_signalled(it)  # before a validation that may be due
             if it % val_every == 0 or it == iterations:
                 val = evaluate(params, va_arr, batch_size, cfg, mesh)
                 vrec = {"kind": "val", "iter": it, "loss": val["loss"], "accuracy": val["accuracy"]}
@@ -589,8 +593,7 @@ def train(
                     best = val["loss"]
                     save(it, tag="best")
             saved = save(it) if it % ckpt_every == 0 or it == iterations else None
-            if _agreed(stop.requested) and it < iterations:  # signalled during validation / save
-                raise TrainingStopped(it, saved or save(it), stop.signum or signal.SIGTERM)
+            stop_if_signalled(it, saved)  # signalled during validation / save
     if bar is not None:
         bar.close()
 
