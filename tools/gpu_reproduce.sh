@@ -34,6 +34,10 @@ E=${E:-1000} BS=${BS:-16} NAV=${NAV:-paper} WORLD=${WORLD:-paper} GEN_B=${GEN_B:
 EVAL_B=${EVAL_B:-1024} TRAIN_HOUSES=${TRAIN_HOUSES:-64} EVAL_HOUSES=${EVAL_HOUSES:-16}
 AGENTS=${AGENTS:-oracle forward random} WORK=${WORK:-/tmp/repro} STEPS=${STEPS:-gen train eval}
 TBUCKETS=${TBUCKETS:-1}
+# JAX's default pool is 75% of the card (60 GB of an H100). The paper train step at BS=16 and
+# T=148 (padding to the longest episode) sends B*T=2368 frames through ResNet-18 at once: B=32 x
+# T=64 (2048 frames) peaked at 58.9 GiB, so expect ~68 GiB. Each part runs alone: give it 94%.
+export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.94}
 mkdir -p "$out" "$WORK"
 t_script=$(date +%s) GRACE_S=${GRACE_S:-120}
 for v in DEADLINE_S GRACE_S; do
