@@ -91,10 +91,14 @@ def main(argv: list[str] | None = None) -> dict:
     print("after one forward action: trunk xy", np.asarray(state.data.qpos[:, :2]).round(2).tolist())
 
     # 5. closed loop: an (untrained) navigator drives every robot, scored with the metrics
-    #    (closed_loop.oracle_agent / random_agent / forward_agent plug in the same way)
+    #    (closed_loop.oracle_agent / random_agent / forward_agent plug in the same way);
+    #    record_attention keeps each decision's attention weights in the record
     params = navigator.init(jax.random.key(0), ncfg)
     agent = closed_loop.navigator_agent(ncfg, long_horizon=False)
-    s0, s_t, recs = closed_loop.make_rollout(env, agent)(params, episodes, jax.random.key(1))
+    run = closed_loop.make_rollout(env, agent, record_attention=True)
+    s0, s_t, recs = run(params, episodes, jax.random.key(1))
+    att = np.asarray(recs.lang_attention[0, 0]).mean(axis=(0, 1))[:4]  # episode 0, decision 0: layer / head mean
+    print("first decision's attention on [CLS] two tokens [SEP]:", att.round(3).tolist())
     rows = closed_loop.episode_results(s0, s_t, recs, gt_length=np.asarray(s0.distance))
     scores = [metrics.episode_metrics(r["dist"], r["xy"], r["valid"], r["gt_length"]) for r in rows]
     out = {"navigator": metrics.aggregate(scores)}

@@ -1,15 +1,19 @@
 """Closed-loop rollouts: baselines, freezing after the end, and the navigator's stepwise decisions
 equal to its teacher-forced ``apply`` on the frames re-rendered from the recorded poses."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from examples import research_script
 from tests import helpers
 from tests.helpers import GEO, standing_policy
 from vln_jax.config import CameraConfig, PhysicsConfig
 from vln_jax.eval import closed_loop as cl
+from vln_jax.locomotion.policy import load_policy
 from vln_jax.model import navigator
 from vln_jax.nav import env as nav
 from vln_jax.nav import expert
@@ -81,7 +85,13 @@ def test_oracle_matches_expert_action_at_start(setup, oracle_run):
 
 
 def test_navigator_stepwise_equals_teacher_forced_apply(setup):
-    env, eps, ncfg = setup
+    standing, eps, ncfg = setup
+    # the shipped walking policy, so every decision sees a new pose (the standing robot would see
+    # its start frame T times); its env is examples/research_script.py's at --size 16 --decisions
+    # 3 (tests/test_examples.py), so the two files share one compiled rollout
+    policy, meta = load_policy(research_script.POLICY)
+    env = standing._replace(policy=policy, cfg=dataclasses.replace(
+        standing.cfg, action_scale=float(meta["action_scale"])))
     params = navigator.init(jax.random.key(1), ncfg)
     agent = cl.navigator_agent(ncfg, long_horizon=False)
     s0, _, recs = cl.make_rollout(env, agent, record_attention=True)(params, eps, jax.random.key(0))
@@ -104,6 +114,8 @@ def test_navigator_stepwise_equals_teacher_forced_apply(setup):
     apply = jax.jit(lambda *a: navigator.apply(*a, ncfg, return_attention=True))
     out = apply(params, eps.ids[i], eps.lang_mask[i], jnp.stack(rgb), jnp.stack(depth))
     want = np.asarray(jax.nn.softmax(out.logits))  # [T, 3] navigator order
+    moved = np.linalg.norm(pos[1:, :2] - pos[:1, :2], axis=-1).max() + np.abs(quat[1:] - quat[:1]).max()
+    assert moved > 1e-3, "the frames are re-rendered at different poses"
     got = np.asarray(recs.probs[i])[:, list(cl.NAVIGATOR_TO_ENV[:3])]
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(np.asarray(recs.lang_attention[i]), np.asarray(out.lang_attention),
