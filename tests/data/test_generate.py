@@ -143,7 +143,8 @@ def test_frames_rerender_bit_identical(full):
     stored, _ = S.load_dataset(out, images=True)
     bare, _ = S.load_dataset(out, images=False)
     assert all(e.images is None for e in bare)
-    rerender.attach_images(bare, CFG.scene, CFG.nav.geodesic, CFG.nav.camera, batch=8)
+    # batch 16: the re-render program of tests/train/test_native_train.py (one compile for both)
+    rerender.attach_images(bare, CFG.scene, CFG.nav.geodesic, CFG.nav.camera, batch=16)
     for a, b in zip(stored, bare):
         for k in ("rgb", "depth", "semantic"):
             assert b.images[k].dtype == a.images[k].dtype, k
