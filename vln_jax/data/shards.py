@@ -33,6 +33,7 @@ import hashlib
 import io
 import json
 import os
+import shutil
 import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -223,11 +224,8 @@ def write_npz(path: str, arrays: dict[str, np.ndarray]) -> tuple[str, int]:
 
 def copy_file(src: str, dst: str) -> None:
     """Copy ``src`` to ``dst`` atomically (temp file + rename): ``dst`` is old or whole."""
-    with open(src, "rb") as f:
-        raw = f.read()
     tmp = f"{dst}.tmp"
-    with open(tmp, "wb") as f:
-        f.write(raw)
+    shutil.copyfile(src, tmp)
     os.replace(tmp, dst)
 
 
