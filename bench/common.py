@@ -77,7 +77,7 @@ def print_table(rows: Sequence[dict[str, Any]], cols: Sequence[str], title: str)
             return f"{v:.4g}"
         return str(v)
 
-    widths = [max(len(c), *(len(fmt(r.get(c, ""))) for r in rows)) for c in cols]
+    widths = [max([len(c)] + [len(fmt(r.get(c, ""))) for r in rows]) for c in cols]
     print(f"\n== {title} ==")
     print("  ".join(c.ljust(w) for c, w in zip(cols, widths)))
     for r in rows:

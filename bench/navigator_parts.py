@@ -325,12 +325,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             out = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=args.timeout_s)
         except subprocess.TimeoutExpired:
             rows.append({"impl": impl, "status": "timeout",
-                         "error": f"killed after {args.timeout_s:.0f} s"})
-            continue
-        got = [ln for ln in out.stdout.splitlines() if ln.startswith(ROW_TAG)]
+                         "error": f"killed after {args.timeout_s:.0f} s (--timeout-s)"})
+            out = None
+        got = [] if out is None else [ln for ln in out.stdout.splitlines() if ln.startswith(ROW_TAG)]
         if got:
             rows += [{**r, "status": "ok"} for r in json.loads(got[-1][len(ROW_TAG):])]
-        else:
+        elif out is not None:
             tail = (out.stderr or out.stdout)[-600:]
             rows.append({"impl": impl, "status": "oom" if _is_oom(Exception(tail)) else "error",
                          "error": f"exit {out.returncode}: {tail}"})

@@ -4,8 +4,8 @@
         [--preset small|paper] [--iterations 1000] [--batch-size 8] [--val-every 100] \
         [--ckpt-every 100] [--seed 0] [--lr 1e-5] [--split episode|house] \
         [--precision float32|bfloat16] [--t-max N] [--num-actions 3|4] [--render-batch 256] \
-        [--frames auto|memory|rerender] [--frame-memory-gib 32] [--t-buckets 1]
-        [--memory none|short_long|topological|combined]
+        [--frames auto|memory|rerender] [--frame-memory-gib 32] [--t-buckets 1] \
+        [--matmul-precision highest|tensorfloat32|default] [--memory none|short_long|topological|combined]
 
 --data DIR: a native dataset (DIR/manifest.json, written by experiments.generate_dataset:
 frames re-rendered from the stored camera poses, tokens and vocab.txt from the dataset, depth
@@ -56,6 +56,10 @@ def main(argv: list[str] | None = None) -> int:
                          "in every episode folder)")
     ap.add_argument("--precision", default="float32", choices=("float32", "bfloat16"),
                     help="matmul dtype (bfloat16: mixed precision, float32 master weights)")
+    ap.add_argument("--matmul-precision", default=None, choices=("highest", "tensorfloat32", "default"),
+                    help="float32 matmul / conv precision of the train and validation steps only "
+                         "(default: the process default, JAX_DEFAULT_MATMUL_PRECISION); "
+                         "tensorfloat32: TF32 on Ampere / Hopper GPUs, as PyTorch's cuDNN convs")
     ap.add_argument("--t-max", type=int, default=None, help="steps per episode (default: longest)")
     ap.add_argument("--t-buckets", type=int, default=1,
                     help="length buckets: each batch is drawn within one and padded to its edge, "
@@ -105,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
                     ckpt_every=args.ckpt_every, seed=args.seed, progress=not args.no_progress,
                     optim_cfg=ocfg, t_max=args.t_max, split=args.split,
                     render_batch=args.render_batch, frames=args.frames,
-                    frame_memory_gib=args.frame_memory_gib, t_buckets=args.t_buckets)
+                    frame_memory_gib=args.frame_memory_gib, t_buckets=args.t_buckets,
+                    matmul_precision=args.matmul_precision)
     except TrainingStopped as e:
         print(e)
         return e.exit_code

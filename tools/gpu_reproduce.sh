@@ -8,6 +8,9 @@
 # Environment (defaults in brackets): E [1000] evaluation episodes, BS [16] training batch,
 # NAV [paper] navigator preset, WORLD [paper] world preset (houses, 224x224 camera), GEN_B
 # [1024] generation batch, EVAL_B [1024] evaluation batch (1000 episodes in one batch: 0.30 s per decision on an H100 vs 0.17 s at 256, so 2x faster per episode), TRAIN_HOUSES [64], EVAL_HOUSES [16],
+# TRAIN_PRECISION [tensorfloat32] train_navigator --matmul-precision (gpu_env.sh makes the process
+# default "highest" for the physics; at highest the 869 run trained at 14.5 episodes/s on an H100,
+# 1.1 s per BS=16 x T=148 step, session 24; the tf32 benchmark step suggests ~1.7x that),
 # TBUCKETS [1] length buckets for training (train_navigator --t-buckets; 3 pads 869 episodes
 # to 70 steps on average instead of 157, but compiles the step 3 times: worth it for long runs),
 # AGENTS [oracle forward random], GEN_ARGS [] config overrides for both datasets (e.g.
@@ -33,7 +36,7 @@ iters=${3:-300}
 E=${E:-1000} BS=${BS:-16} NAV=${NAV:-paper} WORLD=${WORLD:-paper} GEN_B=${GEN_B:-1024}
 EVAL_B=${EVAL_B:-1024} TRAIN_HOUSES=${TRAIN_HOUSES:-64} EVAL_HOUSES=${EVAL_HOUSES:-16}
 AGENTS=${AGENTS:-oracle forward random} WORK=${WORK:-/tmp/repro} STEPS=${STEPS:-gen train eval}
-TBUCKETS=${TBUCKETS:-1}
+TBUCKETS=${TBUCKETS:-1} TRAIN_PRECISION=${TRAIN_PRECISION:-tensorfloat32}
 # JAX's default pool is 75% of the card (60 GB of an H100). The paper train step at BS=16 and
 # T=148 (padding to the longest episode) sends B*T=2368 frames through ResNet-18 at once: B=32 x
 # T=64 (2048 frames) peaked at 58.9 GiB, so expect ~68 GiB. Each part runs alone: give it 94%.
@@ -84,7 +87,8 @@ if wants gen; then
 fi
 if wants train; then
   step train python -m experiments.train_navigator --data "$train" --out "$run" --preset "$NAV" \
-    --iterations "$iters" --batch-size "$BS" --t-buckets "$TBUCKETS" --no-progress
+    --iterations "$iters" --batch-size "$BS" --t-buckets "$TBUCKETS" \
+    --matmul-precision "$TRAIN_PRECISION" --no-progress
   mkdir -p "$out/train"
   for f in log.jsonl loss.png actions.png confusion.json config.json; do
     cp "$run/$f" "$out/train/" 2>/dev/null

@@ -59,3 +59,16 @@ def test_bad_arguments_are_named(capsys):
         with pytest.raises(SystemExit):
             parts.main(argv)
         assert msg in capsys.readouterr().err
+
+
+def test_a_timed_out_implementation_is_written_and_reported(tmp_path, capsys):
+    """A child killed by --timeout-s still leaves the JSON and a named status line (session 24:
+    the vision timing on an H100 died in print_table with no rows and wrote nothing)."""
+    import json
+
+    res = parts.main(["--preset", "small", "--batch", "1", "--steps", "2", "--impls", "jax",
+                      "--parts", "vision", "--timeout-s", "0.01", "--out", str(tmp_path)])
+    assert [r["status"] for r in res["rows"]] == ["timeout"]
+    (f,) = tmp_path.glob("navigator_parts_*.json")
+    assert json.loads(f.read_text())["rows"][0]["status"] == "timeout"
+    assert "jax: timeout: killed after" in capsys.readouterr().out

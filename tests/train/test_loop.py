@@ -217,3 +217,28 @@ def test_cli_and_make_target(dataset, tmp_path):
     assert f"-m experiments.train_navigator --data {dataset} --out {run} --preset small" in dry.stdout
     no_data = subprocess.run(["make", "-n", "navigator"], cwd=root, capture_output=True, text=True)
     assert "set DATA=" in no_data.stdout + no_data.stderr
+
+
+def test_matmul_precision_is_scoped_named_and_part_of_resume(tmp_path):
+    """``train(matmul_precision=...)`` (session 24: TF32 for the H100 training call) sets JAX's
+    precision for the steps only, names a bad value before any data loads, and a checkpoint
+    trained at one precision does not resume at another."""
+    from vln_jax.train import checkpoint
+    from vln_jax.train.loop import check_resume, matmul_precision_scope
+
+    before = jax.config.jax_default_matmul_precision
+    with matmul_precision_scope("tensorfloat32")():
+        assert jax.config.jax_default_matmul_precision == "tensorfloat32"
+    assert jax.config.jax_default_matmul_precision == before
+    with matmul_precision_scope(None)():
+        assert jax.config.jax_default_matmul_precision == before
+    with pytest.raises(ValueError, match=r"matmul_precision='tf32': accepted values are \['highest'"):
+        train(preset("small"), str(tmp_path / "no_data"), str(tmp_path / "run"), iterations=1,
+              batch_size=1, matmul_precision="tf32")
+    run = {"data_dir": "/d", "batch_size": 16, "seed": 0, "t_buckets": 1,
+           "matmul_precision": "tensorfloat32"}
+    check_resume(run, dict(run), "ckpt")
+    with pytest.raises(checkpoint.CheckpointError, match="matmul_precision: checkpoint 'tensorfloat32', now None"):
+        check_resume(run, {**run, "matmul_precision": None}, "ckpt")
+    old = {k: v for k, v in run.items() if k != "matmul_precision"}  # written before session 24
+    check_resume(old, {**run, "matmul_precision": None}, "ckpt")

@@ -22,7 +22,10 @@
   device (``parallel``: the batch sharded along ``"data"``, params replicated; multi-host when
   ``jax.distributed`` was initialised, see ``parallel.maybe_init_distributed``);
 - mixed precision with ``NavigatorConfig.compute_dtype="bfloat16"`` (bf16 matmuls, float32
-  master weights and optimiser state);
+  master weights and optimiser state); ``matmul_precision`` ("highest", "tensorfloat32",
+  "default"; None: the process default, e.g. ``JAX_DEFAULT_MATMUL_PRECISION``) scopes
+  ``jax.default_matmul_precision`` to the train and validation steps only, so frame rendering
+  keeps the process default (TF32 on an H100: ~1.7x the float32 step rate, session 24);
 - every ``val_every`` iterations (and at the end) the validation loss / accuracy; the best
   by validation loss is saved under the tag ``best``;
 - every ``ckpt_every`` iterations (and at the end) ``checkpoint.save`` with the rng key and the
@@ -53,6 +56,7 @@ Returns a dict with ``params``, ``opt_state``, ``history`` (train records), ``va
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -60,6 +64,7 @@ import json
 import os
 import signal
 import time
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -261,9 +266,23 @@ def check_checkpoint(saved: dict[str, Any], cfg: NavigatorConfig, vocab: dict[st
 
 # run settings a resumed run must share with the checkpoint's run (``iterations`` may grow)
 RESUME_KEYS: tuple[str, ...] = ("data_dir", "batch_size", "seed", "split", "val_fraction",
-                                "n_train", "n_val", "t_buckets", "t_max")
+                                "n_train", "n_val", "t_buckets", "t_max", "matmul_precision")
 # the value a key had in checkpoints written before it was recorded
-RESUME_DEFAULTS: dict[str, Any] = {"t_buckets": 1}
+RESUME_DEFAULTS: dict[str, Any] = {"t_buckets": 1, "matmul_precision": None}
+
+
+MATMUL_PRECISIONS = ("highest", "tensorfloat32", "default")
+
+
+def matmul_precision_scope(name: str | None) -> Callable[[], contextlib.AbstractContextManager]:
+    """A factory of the context the train / validation steps run in: ``jax.default_matmul_precision``
+    for ``name``, or nothing (the process default) for None."""
+    if name is None:
+        return contextlib.nullcontext
+    if name not in MATMUL_PRECISIONS:
+        raise ValueError(f"matmul_precision={name!r}: accepted values are "
+                         f"{list(MATMUL_PRECISIONS)} or None (the process default)")
+    return lambda: jax.default_matmul_precision(name)
 
 
 def check_resume(saved: dict[str, Any], current: dict[str, Any], path: str) -> None:
@@ -380,6 +399,7 @@ def train(
     frames: str = "auto",
     frame_memory_gib: float = 32.0,
     t_buckets: int = 1,
+    matmul_precision: str | None = None,
 ) -> dict[str, Any]:
     """Train (or resume) a navigator run in ``out_dir``; see the module docstring.
 
@@ -392,9 +412,10 @@ def train(
     when they fit in ``frame_memory_gib`` GiB. Both give the same frames. ``t_buckets``:
     length buckets of the training episodes (``data.bucket_edges``): each batch is padded to
     its bucket's edge instead of the longest episode (1: no buckets; each edge is one more
-    compile of the train step)."""
+    compile of the train step). ``matmul_precision``: see the module docstring."""
     t_setup = time.perf_counter()
     data_mod.check_t_buckets(t_buckets)  # named before any data loads
+    steps_precision = matmul_precision_scope(matmul_precision)
     ocfg = OptimConfig() if optim_cfg is None else optim_cfg
     if split not in SPLITS:
         raise ValueError(f"split={split!r}: accepted values are {list(SPLITS)}")
@@ -488,7 +509,7 @@ def train(
         "train": {"data_dir": os.path.abspath(data_dir), "iterations": iterations,
                   "batch_size": batch_size, "val_every": val_every, "ckpt_every": ckpt_every,
                   "seed": seed, "t_max": arrays.t_max, "split": split,
-                  "t_buckets": t_buckets,
+                  "t_buckets": t_buckets, "matmul_precision": matmul_precision,
                   "bucket_edges": edges if groups is not None else [arrays.t_max],
                   "val_fraction": val_fraction, "n_train": len(tr_arr), "n_val": len(va_arr),
                   "houses_train_val": n_houses, "n_truncated_instructions": arrays.num_truncated,
@@ -563,8 +584,9 @@ def train(
             nxt = batcher.peek() if it < iterations else None  # the batch after this one
             b = prefetch.get(idx, nxt)  # raw frames on the devices, this process's rows
             b = data_mod.prepare_batch(b, cfg.vision)  # raw frames -> inputs, on the device
-            params, opt_state, st = train_step(params, opt_state, b, jax.random.fold_in(rng, it),
-                                               cfg, ocfg)
+            with steps_precision():
+                params, opt_state, st = train_step(params, opt_state, b,
+                                                   jax.random.fold_in(rng, it), cfg, ocfg)
             st = {k: float(v) for k, v in jax.device_get(st).items()}
             sps = batch_size / (time.perf_counter() - t0)
             t_b = batch_t(idx)
@@ -584,7 +606,8 @@ def train(
                                    compile_s, len(compiled_t)))
             stop_if_signalled(it)  # before a validation that may be due
             if it % val_every == 0 or it == iterations:
-                val = evaluate(params, va_arr, batch_size, cfg, mesh)
+                with steps_precision():
+                    val = evaluate(params, va_arr, batch_size, cfg, mesh)
                 vrec = {"kind": "val", "iter": it, "loss": val["loss"], "accuracy": val["accuracy"]}
                 recs.append(vrec)
                 logf.write(json.dumps(vrec) + "\n")
@@ -598,7 +621,8 @@ def train(
         bar.close()
 
     if val is None:
-        val = evaluate(params, va_arr, batch_size, cfg, mesh)
+        with steps_precision():
+            val = evaluate(params, va_arr, batch_size, cfg, mesh)
     if lead:
         with open(os.path.join(out_dir, "confusion.json"), "w") as f:
             json.dump({"actions": names, "confusion_true_by_pred": val["confusion"],
