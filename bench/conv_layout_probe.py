@@ -4,10 +4,12 @@
 
 Compiles the vision part's forward + backward (``bench.navigator_parts``'s ``vision`` program,
 paper preset) at a small batch and counts, in the optimised HLO: the cuDNN convolution calls
-with their operand layouts, and the ``transpose`` / ``copy`` ops (layout changes XLA inserted).
+with their ``dim_labels`` and output layouts, and the ``transpose`` / ``copy`` ops (layout
+changes XLA inserted), at the top level (own kernels) and in all (fused ones included).
 Run it with and without ``XLA_FLAGS=--xla_gpu_force_conv_nhwc`` to see whether the default
 picks NCHW for float32 (TF32) convolutions (PyTorch's baseline runs channels_last). Prints one
-JSON line.
+JSON line. Session 24 (H100): the flag changed nothing (the same 701,213-character HLO, 67
+convs with output layout {3,2,1,0}); the dim_labels count says which layout that is.
 """
 
 from __future__ import annotations
@@ -17,6 +19,36 @@ import collections
 import json
 import os
 import re
+
+
+def entry_computation(hlo: str) -> str:
+    """The ENTRY computation's text: its top-level ops (fusions' bodies are other computations)."""
+    start = hlo.find("\nENTRY ")
+    if start < 0:
+        return ""
+    end = hlo.find("\n}", start)
+    return hlo[start:end if end >= 0 else len(hlo)]
+
+
+def summarise(hlo: str) -> dict:
+    """Counts in optimised HLO text: cuDNN conv calls by target and by ``dim_labels`` (``b01f``
+    = NHWC activations, ``bf01`` = NCHW), their output layouts, and the transposes / copies
+    that run as their own kernels (top level of ENTRY) against all of them (fused included)."""
+    conv_lines = [ln for ln in hlo.splitlines() if "__cudnn$conv" in ln and "custom_call_target" in ln]
+    top = entry_computation(hlo)
+    return {
+        "cudnn_convs": dict(collections.Counter(
+            m for ln in conv_lines for m in re.findall(r'custom_call_target="(__cudnn\$conv[A-Za-z]*)"', ln))),
+        "conv_dim_labels": dict(collections.Counter(
+            m for ln in conv_lines for m in re.findall(r"dim_labels=([0-9a-z_>-]+)", ln))),
+        "conv_output_layouts": dict(collections.Counter(
+            m for ln in conv_lines for m in re.findall(r"= \(?f32\[[0-9,]+\]\{([0-9,]+)\}", ln))),
+        "transposes_top_level": len(re.findall(r"\btranspose\(", top)),
+        "copies_top_level": len(re.findall(r"\bcopy\(", top)),
+        "transposes": len(re.findall(r"\btranspose\(", hlo)),
+        "copies": len(re.findall(r"\bcopy\(", hlo)),
+        "hlo_chars": len(hlo),
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -45,14 +77,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     with jax.default_matmul_precision(JAX_PRECISION[a.precision]):
         hlo = jax.jit(jax.grad(total)).lower(params).compile().as_text()
-    convs = re.findall(r"custom_call_target=\"(__cudnn\$conv[A-Za-z]*)\"", hlo)
-    layouts = collections.Counter(
-        m for m in re.findall(r"= \(?f32\[[0-9,]+\]\{([0-9,]+)\}[^\n]*__cudnn\$conv", hlo))
     out = {"xla_flags": os.environ.get("XLA_FLAGS", ""), "precision": a.precision,
-           "device": jax.devices()[0].device_kind, "cudnn_convs": dict(collections.Counter(convs)),
-           "conv_output_layouts": dict(layouts),
-           "transposes": len(re.findall(r"\btranspose\(", hlo)),
-           "copies": len(re.findall(r"\bcopy\(", hlo)), "hlo_chars": len(hlo)}
+           "device": jax.devices()[0].device_kind, **summarise(hlo)}
     print("CONV_LAYOUT " + json.dumps(out))
     return out
 

@@ -13,7 +13,7 @@
 # 1.1 s per BS=16 x T=148 step, session 24; the tf32 benchmark step suggests ~1.7x that),
 # TBUCKETS [1] length buckets for training (train_navigator --t-buckets; 3 pads 869 episodes
 # to 70 steps on average instead of 157, but compiles the step 3 times: worth it for long runs),
-# AGENTS [oracle forward random], GEN_ARGS [] config overrides for both datasets (e.g.
+# AGENTS [oracle forward random] (AGENTS= : the navigator alone), GEN_ARGS [] config overrides for both datasets (e.g.
 # "task.min_distance=1.0 task.max_distance=2.5" for a quick CPU check), WORK [/tmp/repro] where the shards go (not sent back: frames
 # are re-rendered from them). Logs, stats, the training run's plots / config and every
 # evaluation report go under OUT; a summary of the headline numbers is printed at the end.
@@ -35,7 +35,7 @@ n=${2:-869}
 iters=${3:-300}
 E=${E:-1000} BS=${BS:-16} NAV=${NAV:-paper} WORLD=${WORLD:-paper} GEN_B=${GEN_B:-1024}
 EVAL_B=${EVAL_B:-1024} TRAIN_HOUSES=${TRAIN_HOUSES:-64} EVAL_HOUSES=${EVAL_HOUSES:-16}
-AGENTS=${AGENTS:-oracle forward random} WORK=${WORK:-/tmp/repro} STEPS=${STEPS:-gen train eval}
+AGENTS=${AGENTS-oracle forward random} WORK=${WORK:-/tmp/repro} STEPS=${STEPS:-gen train eval}
 TBUCKETS=${TBUCKETS:-1} TRAIN_PRECISION=${TRAIN_PRECISION:-tensorfloat32}
 # JAX's default pool is 75% of the card (60 GB of an H100). The paper train step at BS=16 and
 # T=148 (padding to the longest episode) sends B*T=2368 frames through ResNet-18 at once: B=32 x

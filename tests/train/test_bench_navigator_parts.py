@@ -72,3 +72,21 @@ def test_a_timed_out_implementation_is_written_and_reported(tmp_path, capsys):
     (f,) = tmp_path.glob("navigator_parts_*.json")
     assert json.loads(f.read_text())["rows"][0]["status"] == "timeout"
     assert "jax: timeout: killed after" in capsys.readouterr().out
+
+
+def test_conv_layout_probe_counts_dim_labels_and_top_level_copies():
+    from bench.conv_layout_probe import summarise
+
+    hlo = "\n".join([
+        "HloModule m", "",
+        "%fused (p: f32[2,3]) -> f32[3,2] {",
+        "  %t = f32[3,2]{1,0} transpose(f32[2,3]{1,0} %p), dimensions={1,0}", "}", "",
+        "ENTRY %main (a: f32[4,8,8,3]) -> f32[4,16,8,8] {",
+        '  %c = (f32[4,16,8,8]{3,2,1,0}, u8[0]{0}) custom-call(f32[4,8,8,3]{3,2,1,0} %a), '
+        'dim_labels=b01f_01io->bf01, custom_call_target="__cudnn$convForward"',
+        "  %k = f32[4]{0} copy(f32[4]{0} %y)", "}"])
+    s = summarise(hlo)
+    assert s["cudnn_convs"] == {"__cudnn$convForward": 1}
+    assert s["conv_dim_labels"] == {"b01f_01io->bf01": 1}
+    assert s["conv_output_layouts"] == {"3,2,1,0": 1}
+    assert (s["transposes_top_level"], s["transposes"], s["copies_top_level"]) == (0, 1, 1)
