@@ -9,7 +9,9 @@ changes XLA inserted), at the top level (own kernels) and in all (fused ones inc
 Run it with and without ``XLA_FLAGS=--xla_gpu_force_conv_nhwc`` to see whether the default
 picks NCHW for float32 (TF32) convolutions (PyTorch's baseline runs channels_last). Prints one
 JSON line. Session 24 (H100): the flag changed nothing (the same 701,213-character HLO, 67
-convs with output layout {3,2,1,0}); the dim_labels count says which layout that is.
+convs with output layout {3,2,1,0}); the dim_labels count says which layout that is. Its
+transpose / copy counts (660 / 71) also counted JAX's ``metadata={op_name=".../transpose(jvp())
+..."}`` strings; only opcodes are counted now.
 """
 
 from __future__ import annotations
@@ -23,9 +25,10 @@ import re
 
 def entry_computation(hlo: str) -> str:
     """The ENTRY computation's text: its top-level ops (fusions' bodies are other computations)."""
-    start = hlo.find("\nENTRY ")
-    if start < 0:
+    m = re.search(r"^ENTRY ", hlo, re.M)
+    if m is None:
         return ""
+    start = m.start()
     end = hlo.find("\n}", start)
     return hlo[start:end if end >= 0 else len(hlo)]
 
@@ -36,6 +39,9 @@ def summarise(hlo: str) -> dict:
     that run as their own kernels (top level of ENTRY) against all of them (fused included)."""
     conv_lines = [ln for ln in hlo.splitlines() if "__cudnn$conv" in ln and "custom_call_target" in ln]
     top = entry_computation(hlo)
+
+    def ops(text: str, op: str) -> int:  # instructions whose opcode is op (not metadata op_names)
+        return len(re.findall(rf"^\s*(?:ROOT\s+)?%\S+\s*=\s*[^=]*?\s{op}\(", text, re.M))
     return {
         "cudnn_convs": dict(collections.Counter(
             m for ln in conv_lines for m in re.findall(r'custom_call_target="(__cudnn\$conv[A-Za-z]*)"', ln))),
@@ -43,10 +49,10 @@ def summarise(hlo: str) -> dict:
             m for ln in conv_lines for m in re.findall(r"dim_labels=([0-9a-z_>-]+)", ln))),
         "conv_output_layouts": dict(collections.Counter(
             m for ln in conv_lines for m in re.findall(r"= \(?f32\[[0-9,]+\]\{([0-9,]+)\}", ln))),
-        "transposes_top_level": len(re.findall(r"\btranspose\(", top)),
-        "copies_top_level": len(re.findall(r"\bcopy\(", top)),
-        "transposes": len(re.findall(r"\btranspose\(", hlo)),
-        "copies": len(re.findall(r"\bcopy\(", hlo)),
+        "transposes_top_level": ops(top, "transpose"),
+        "copies_top_level": ops(top, "copy"),
+        "transposes": ops(hlo, "transpose"),
+        "copies": ops(hlo, "copy"),
         "hlo_chars": len(hlo),
     }
 

@@ -323,9 +323,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                "--parts", ",".join(names)]
         try:
             out = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=args.timeout_s)
-        except subprocess.TimeoutExpired:
+        except subprocess.TimeoutExpired as e:
+            said = e.stderr or e.stdout or ""  # where the child got to
+            said = said.decode(errors="replace") if isinstance(said, bytes) else said
             rows.append({"impl": impl, "status": "timeout",
-                         "error": f"killed after {args.timeout_s:.0f} s (--timeout-s)"})
+                         "error": f"killed after {args.timeout_s:.0f} s (--timeout-s); "
+                                  f"its output ended: {said[-300:]!r}"})
             out = None
         got = [] if out is None else [ln for ln in out.stdout.splitlines() if ln.startswith(ROW_TAG)]
         if got:

@@ -84,7 +84,9 @@ def test_conv_layout_probe_counts_dim_labels_and_top_level_copies():
         "ENTRY %main (a: f32[4,8,8,3]) -> f32[4,16,8,8] {",
         '  %c = (f32[4,16,8,8]{3,2,1,0}, u8[0]{0}) custom-call(f32[4,8,8,3]{3,2,1,0} %a), '
         'dim_labels=b01f_01io->bf01, custom_call_target="__cudnn$convForward"',
-        "  %k = f32[4]{0} copy(f32[4]{0} %y)", "}"])
+        "  %k = f32[4]{0} copy(f32[4]{0} %y)",
+        '  ROOT %f = f32[4]{0} fusion(%k), kind=kLoop, calls=%fused, '
+        'metadata={op_name="jit(f)/transpose(jvp())/conv_general_dilated"}', "}"])
     s = summarise(hlo)
     assert s["cudnn_convs"] == {"__cudnn$convForward": 1}
     assert s["conv_dim_labels"] == {"b01f_01io->bf01": 1}

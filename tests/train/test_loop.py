@@ -242,3 +242,30 @@ def test_matmul_precision_is_scoped_named_and_part_of_resume(tmp_path):
         check_resume(run, {**run, "matmul_precision": None}, "ckpt")
     old = {k: v for k, v in run.items() if k != "matmul_precision"}  # written before session 24
     check_resume(old, {**run, "matmul_precision": None}, "ckpt")
+
+
+def test_train_runs_its_steps_at_the_asked_precision(dataset, tmp_path, monkeypatch):
+    """The train and validation steps run under ``matmul_precision``; the run config records
+    it, and resuming that run at the process default is refused."""
+    from vln_jax.train import checkpoint, loop
+
+    seen = []
+
+    def spy(fn):
+        def run(*a, **k):
+            seen.append((fn.__name__, jax.config.jax_default_matmul_precision))
+            return fn(*a, **k)
+        return run
+
+    monkeypatch.setattr(loop, "train_step", spy(loop.train_step))
+    monkeypatch.setattr(loop, "eval_step", spy(loop.eval_step))
+    out = str(tmp_path / "run")
+    kw = {**KW, "ckpt_every": 1}
+    train(CFG, dataset, out, iterations=1, matmul_precision="tensorfloat32", **kw)
+    assert {n for n, _ in seen} == {"train_step", "eval_step"}
+    assert {p for _, p in seen} == {"tensorfloat32"}
+    with open(os.path.join(out, "config.json")) as f:
+        run = json.load(f)["train"]
+    assert run["matmul_precision"] == run["matmul_precision_effective"] == "tensorfloat32"
+    with pytest.raises(checkpoint.CheckpointError, match="matmul_precision: checkpoint 'tensorfloat32'"):
+        train(CFG, dataset, out, iterations=2, **kw)

@@ -510,6 +510,8 @@ def train(
                   "batch_size": batch_size, "val_every": val_every, "ckpt_every": ckpt_every,
                   "seed": seed, "t_max": arrays.t_max, "split": split,
                   "t_buckets": t_buckets, "matmul_precision": matmul_precision,
+                  # what the steps ran at (the flag, else the process default; informational)
+                  "matmul_precision_effective": matmul_precision or jax.config.jax_default_matmul_precision,
                   "bucket_edges": edges if groups is not None else [arrays.t_max],
                   "val_fraction": val_fraction, "n_train": len(tr_arr), "n_val": len(va_arr),
                   "houses_train_val": n_houses, "n_truncated_instructions": arrays.num_truncated,
