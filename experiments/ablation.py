@@ -5,7 +5,8 @@
         [--eval-episodes 1000] [--preset small|paper] [--world paper|small] [--iterations 300]
         [--batch-size 16] [--t-buckets 1] [--lr LR] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
         [--dagger-train-steps 8] [--gen-batch 1024] [--eval-batch 256] [--train-houses 64]
-        [--eval-houses 16] [--bank-episodes 256] [--policy auto|standing|PATH] [--dry-run]
+        [--eval-houses 16] [--bank-episodes 256] [--policy auto|standing|PATH]
+        [--matmul-precision highest|tensorfloat32|default] [--dry-run]
         [-- generate_dataset config overrides, e.g. task.max_distance=2.5]
 
 For every task (R2R-style episodes scored on unseen houses; long-horizon tasks) it generates a
@@ -112,6 +113,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--eval-houses", type=int, default=16)
     ap.add_argument("--bank-episodes", type=int, default=256)
     ap.add_argument("--policy", default="auto", help="locomotion policy: auto | standing | PATH.npz")
+    ap.add_argument("--matmul-precision", default=None, choices=("highest", "tensorfloat32", "default"),
+                    help="the navigator's matmul / conv precision in training, DAgger and evaluation "
+                         "(default: the runners' float32 'highest'); the physics keep float32")
     ap.add_argument("--dry-run", action="store_true", help="print the steps, run nothing")
     ap.add_argument("--table-only", action="store_true", help="rebuild the table from the reports in OUT")
     ap.add_argument("--merge", nargs="*", default=[], help="other ablation OUT folders to merge into the table")
@@ -134,6 +138,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
     """The steps of the run, in order (generation, then per row: teacher forcing, DAgger, evaluation)."""
     w = args.work
     lr = () if args.lr is None else ("--lr", repr(args.lr))
+    mp = () if args.matmul_precision is None else ("--matmul-precision", args.matmul_precision)
     steps: list[Step] = []
     for task in args.tasks:
         train_d, eval_d = os.path.join(w, f"{task}_train"), os.path.join(w, f"{task}_eval")
@@ -156,7 +161,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
                 steps.append(Step(f"{task}.{r}.train", (
                     "experiments.train_navigator", "--data", train_d, "--out", tf, "--preset", args.preset,
                     "--iterations", str(args.iterations), "--batch-size", str(args.batch_size),
-                    "--t-buckets", str(args.t_buckets), "--memory", spec.memory, *lr, "--no-progress"),
+                    "--t-buckets", str(args.t_buckets), "--memory", spec.memory, *lr, *mp, "--no-progress"),
                     keep=tf))
             final = tf
             if spec.dagger:
@@ -167,11 +172,11 @@ def plan(args: argparse.Namespace) -> list[Step]:
                     "--iterations", str(args.dagger_iterations),
                     "--rollout-batch", str(args.dagger_rollout_batch), "--train-steps", str(args.dagger_train_steps),
                     "--buffer-capacity", str(args.dagger_buffer), "--batch-size", str(args.batch_size),
-                    *lr, "--no-progress"), clear=final, keep=final))
+                    *lr, *mp, "--no-progress"), clear=final, keep=final))
             ev = ["experiments.evaluate", "--checkpoint", final, "--data", eval_d, "--split", EVAL_SPLIT[task],
                   "--episodes", str(args.eval_episodes), "--batch", str(args.eval_batch), "--policy", args.policy,
                   "--out", os.path.join(args.out, "eval", f"{task}.{r}"), "--videos", "1", "--maps", "2",
-                  "--no-progress"]
+                  *mp, "--no-progress"]
             if spec.bank:
                 ev += ["--bank", train_d, "--bank-episodes", str(args.bank_episodes)]
             if r in args.rows:

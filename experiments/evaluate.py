@@ -3,7 +3,7 @@
     python -m experiments.evaluate (--checkpoint PATH | --agent random|forward|oracle)
         --data DIR --split seen|unseen|long_horizon [--episodes N] [--batch B] [--out DIR]
         [--videos K] [--maps M] [--mount head|mast|head,mast] [--policy auto|standing|PATH]
-        [--vocab vocab.txt] [--seed S] [--no-progress]
+        [--vocab vocab.txt] [--seed S] [--matmul-precision highest|tensorfloat32|default] [--no-progress]
         [--bank TRAIN_DATA [--bank-episodes 256] [--bank-capacity 4096]]
 
 --data: a dataset of evaluation episodes from ``experiments.generate_dataset`` (for unseen
@@ -18,6 +18,8 @@ dataset's); results are broken down by mount (and by task length for long-horizo
 the checkpoint's visual tokens of --bank-episodes training episodes (in its training houses; an
 unseen-house evaluation refuses a bank holding evaluation houses) with the expert's actions,
 --bank-capacity of them kept, retrieved top-k by cosine similarity and blended into the logits.
+--matmul-precision: the navigator's forward inside the rollout only (vln_jax.precision); the
+MJX physics and the renderer keep float32 "highest".
 
 Writes DIR/results.json, results.md, config.json, maps/, videos/ and (navigator) attention/.
 Exit status 2 with an error naming the problem for bad input (before any rollout).
@@ -50,6 +52,9 @@ def parse(argv: list[str]):  # noqa: ANN201
     ap.add_argument("--bank", default="", help="a memory navigator's long-term bank: its native training dataset")
     ap.add_argument("--bank-episodes", type=int, default=256, help="bank episodes (in the checkpoint's training houses)")
     ap.add_argument("--bank-capacity", type=int, default=4096, help="bank entries (evenly spaced valid steps)")
+    ap.add_argument("--matmul-precision", default=None, choices=("highest", "tensorfloat32", "default"),
+                    help="the navigator's matmul / conv precision in the rollout (default: the process's "
+                         "float32 'highest'; physics and rendering keep it). tensorfloat32: TF32 on a GPU")
     ap.add_argument("--no-progress", action="store_true")
     return ap.parse_args(argv)
 
@@ -72,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         ecfg = EvalConfig(data=args.data, split=args.split, agent=agent, checkpoint=args.checkpoint or "",
                           episodes=args.episodes, batch=args.batch, out=out, videos=args.videos, maps=args.maps,
                           mounts=mounts, policy=args.policy, vocab=args.vocab, seed=args.seed,
-                          bank=args.bank, bank_episodes=args.bank_episodes, bank_capacity=args.bank_capacity)
+                          bank=args.bank, bank_episodes=args.bank_episodes, bank_capacity=args.bank_capacity,
+                          matmul_precision=args.matmul_precision)
         res = evaluate(ecfg, progress=not args.no_progress)
     except (ConfigError, EvalError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -7,6 +7,7 @@
         [--student greedy|sample] [--temperature 1.0] [--buffer-capacity 64]
         [--buffer-mode reservoir|ring] [--frame-dtype float32|bfloat16] [--train-steps 8]
         [--batch-size 4] [--pretrain-steps 100] [--ckpt-every 0] [--seed 0]
+        [--matmul-precision highest|tensorfloat32|default]
 
 --data: a native dataset from ``experiments.generate_dataset`` (R2R-style -> a 3-action
 navigator, long-horizon -> 4 actions with stop). Its first --episodes episodes are the training

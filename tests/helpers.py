@@ -183,3 +183,30 @@ def shipped_flat_rollout(params: PolicyParams, meta: dict) -> ShippedRun:
     carry, batch = L.make_reset(env)(jax.random.PRNGKey(0), jnp.asarray(SHIPPED_MODES, jnp.int32))
     end = L.make_rollout(env, warmup_steps=warm)(params, carry, batch, n_steps=steps)
     return ShippedRun(cfg, env, carry, batch, end, steps, warm)
+
+
+def dot_precisions(jaxpr) -> dict[str, int]:  # noqa: ANN001
+    """How many ``dot_general`` / ``conv_general_dilated`` equations of a (closed) jaxpr, nested
+    ones included (scan, pjit, cond, custom_jvp bodies), carry each precision: ``{"HIGH": n,
+    "HIGHEST": m, "None": k, ...}`` by the name of the lhs operand's precision."""
+    import collections
+
+    from jax.extend import core as jcore
+
+    counts: collections.Counter = collections.Counter()
+
+    def visit(jp) -> None:  # noqa: ANN001
+        for eqn in jp.eqns:
+            if eqn.primitive.name in ("dot_general", "conv_general_dilated"):
+                p = eqn.params.get("precision")
+                name = "None" if p is None else str(p[0] if isinstance(p, tuple) else p).split(".")[-1]
+                counts[name] += 1
+            for v in eqn.params.values():
+                for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+                    if isinstance(sub, jcore.ClosedJaxpr):
+                        visit(sub.jaxpr)
+                    elif isinstance(sub, jcore.Jaxpr):
+                        visit(sub)
+
+    visit(jaxpr.jaxpr if hasattr(jaxpr, "jaxpr") else jaxpr)
+    return dict(counts)

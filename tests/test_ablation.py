@@ -56,6 +56,18 @@ def test_plan_long_horizon_and_overrides(tmp_path):
     assert flag(st["long_horizon.topological.eval"], "--policy") == "standing"
 
 
+def test_matmul_precision_reaches_the_navigator_steps_only(tmp_path):
+    """--matmul-precision goes to every training, DAgger and evaluation step, not to generation;
+    without it no step's flags change (finished steps of older runs stay valid)."""
+    argv = ["--out", str(tmp_path), "--tasks", "r2r", "--rows", "dagger"]
+    plain = steps_of(argv)
+    assert not any("--matmul-precision" in s.argv for s in plain.values())
+    st = steps_of([*argv, "--matmul-precision", "tensorfloat32"])
+    for name in ("r2r.baseline.train", "r2r.dagger.dagger", "r2r.dagger.eval"):
+        assert flag(st[name], "--matmul-precision") == "tensorfloat32", name
+    assert st["r2r.gen_train"].argv == plain["r2r.gen_train"].argv
+
+
 @pytest.mark.parametrize("argv, msg", [
     (["--rows", "baseline,memory"], "--rows"),
     (["--tasks", "vln"], "--tasks"),

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vln_jax import precision
 from vln_jax.model import depth_cnn, navigator, resnet
 from vln_jax.model.navigator import NavigatorConfig
 from vln_jax.nav import env as nav
@@ -190,6 +191,16 @@ def navigator_agent(ncfg: NavigatorConfig, long_horizon: bool) -> Agent:
         return (h, lang, mask), probs, (w_lang.astype(jnp.float32), w_vis.astype(jnp.float32))
 
     return Agent("navigator", init, act, ((n_layers, heads, lc.max_len), (n_layers, heads, 2)))
+
+
+def with_matmul_precision(agent: Agent, name: str | None) -> Agent:
+    """``agent`` with its ``init`` / ``act`` traced under ``jax.default_matmul_precision(name)``
+    (``vln_jax.precision``): the navigator's convs and matmuls at ``name`` (e.g.
+    "tensorfloat32" on a GPU), the physics and renderer of the rollout around them at the
+    process default. None: ``agent`` unchanged."""
+    if precision.check_matmul_precision(name) is None:
+        return agent
+    return agent._replace(init=precision.scoped(agent.init, name), act=precision.scoped(agent.act, name))
 
 
 def num_decisions(cfg: nav.NavConfig) -> int:

@@ -46,6 +46,7 @@ from vln_jax.eval import report as R
 from vln_jax.eval.episodes import EvalError
 from vln_jax.model import navigator
 from vln_jax.nav import env as nav
+from vln_jax.precision import check_matmul_precision
 from vln_jax.sim_jit import sim_jit
 from vln_jax.world import camera
 from vln_jax.world.scene_arrays import index as index_scene
@@ -79,6 +80,9 @@ class EvalConfig:
     bank: str = ""  # native training dataset of a memory navigator's long-term bank ("" = no bank)
     bank_episodes: int = 256  # the bank's episodes (the first N in the checkpoint's training houses)
     bank_capacity: int = 4096  # K bank entries (evenly spaced valid steps)
+    # the navigator's matmul / conv precision inside the rollout (vln_jax.precision); None: the
+    # process default (the runner's "highest"); physics and rendering always keep the default
+    matmul_precision: str | None = None
 
     def __post_init__(self) -> None:
         _check_choice(self, "split", SPLITS)
@@ -90,6 +94,13 @@ class EvalConfig:
         _check_int(self, "seed", 0, 2**31 - 1)
         _check_int(self, "bank_episodes", 1, 10**6)
         _check_int(self, "bank_capacity", 1, 1 << 20)
+        try:
+            check_matmul_precision(self.matmul_precision, "eval.matmul_precision")
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        if self.matmul_precision is not None and self.agent != "navigator":
+            raise ConfigError(f"eval.matmul_precision={self.matmul_precision!r}: only the navigator agent has "
+                              f"matmuls to scope (agent={self.agent!r})")
         if self.bank and self.agent != "navigator":
             raise ConfigError(f"eval.bank={self.bank!r}: only a memory navigator checkpoint uses a long-term "
                               f"bank (agent={self.agent!r})")
@@ -425,7 +436,8 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
                          f"the short-term memory only")
         agent = (cl.navigator_agent(ncfg, lh) if ncfg.memory == "none"
                  else cl.memory_navigator_agent(ncfg, lh, bank=bank))
-        agent_key: tuple = ("navigator", ncfg, lh) + bank_key
+        agent = cl.with_matmul_precision(agent, ecfg.matmul_precision)
+        agent_key: tuple = ("navigator", ncfg, lh, ecfg.matmul_precision) + bank_key
     else:
         ids, mask = E.dataset_tokens(eps)
         # one program for the three baselines: a second baseline in this process reuses it

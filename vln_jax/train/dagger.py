@@ -122,6 +122,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vln_jax import precision
 from vln_jax.config import ConfigError, _check_choice, _check_float, _check_int
 from vln_jax.data import shards
 from vln_jax.eval import closed_loop as cl
@@ -183,6 +184,9 @@ class DaggerConfig:
     pretrain_steps: int = 100  # two_stage: supervised steps before the on-policy stage
     ckpt_every: int = 0  # checkpoint every this many phases (0: only at the end)
     seed: int = 0
+    # the navigator's matmul / conv precision (vln_jax.precision) in its training steps and in
+    # the student's forward inside rollouts; None: the process default. MJX and the expert keep it
+    matmul_precision: str | None = None
 
     def __post_init__(self) -> None:
         _check_choice(self, "schedule", SCHEDULES)
@@ -205,6 +209,10 @@ class DaggerConfig:
                               f"needs an integer >= 1 (the supervised pre-training steps)")
         _check_int(self, "ckpt_every", 0, 10**9)
         _check_int(self, "seed", 0, 2**31 - 1)
+        try:
+            precision.check_matmul_precision(self.matmul_precision, "dagger.matmul_precision")
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
 
     @property
     def needs_supervised(self) -> bool:
@@ -291,11 +299,13 @@ def _check_action_space(ncfg: NavigatorConfig, long_horizon: bool) -> None:
 
 def make_mixture_rollout(env: nav.NavEnv, ncfg: NavigatorConfig, ecfg: expert.ExpertConfig | None = None,
                          decisions: int | None = None, student: str = "greedy",
-                         temperature: float = 1.0) -> Callable:
+                         temperature: float = 1.0, matmul_precision: str | None = None) -> Callable:
     """``jit((params, episodes [B], beta [] float, key) -> Rollout)``; see the module docstring.
 
     ``beta`` is traced (one compile for every beta). ``ecfg``: the expert that labels (default
-    ``ExpertConfig()``, the dataset generator's)."""
+    ``ExpertConfig()``, the dataset generator's). ``matmul_precision``: the student's forward
+    (language, visual token, LXRT step) is traced at it; physics, rendering and the expert at
+    the process default."""
     _check_action_space(ncfg, env.cfg.long_horizon)
     if student not in STUDENT_POLICIES:
         raise ValueError(f"student={student!r}: must be one of {list(STUDENT_POLICIES)}")
@@ -304,19 +314,22 @@ def make_mixture_rollout(env: nav.NavEnv, ncfg: NavigatorConfig, ecfg: expert.Ex
     to_env = jnp.asarray(cl.NAVIGATOR_TO_ENV, jnp.int32)  # [4] navigator index -> env id
     to_nav = jnp.asarray(ENV_TO_NAVIGATOR, jnp.int32)  # [4] env id -> navigator index
     geo, lh = env.cfg.geodesic, env.cfg.long_horizon
+    student_scope = precision.matmul_precision_scope(matmul_precision)
 
     def one(params, ep: EpisodeInputs, beta: jax.Array, key: jax.Array):  # noqa: ANN001, ANN202
-        p = navigator.compute_params(params, ncfg)
         s0 = nav.reset(env, ep.scene, ep.fields, ep.n_subtasks, ep.start)
-        lang = navigator.encode_language(p, ep.ids, ep.lang_mask, ncfg)  # [L, H]
-        c0 = navigator.init_carry(lang, ncfg)
+        with student_scope():
+            p = navigator.compute_params(params, ncfg)
+            lang = navigator.encode_language(p, ep.ids, ep.lang_mask, ncfg)  # [L, H]
+            c0 = navigator.init_carry(lang, ncfg)
 
         def body(carry, k):  # noqa: ANN001, ANN202
             s, c = carry
             k_mix, k_stu = jax.random.split(k)
             rgb, depth = cl.navigator_frame_inputs(s.frame, ncfg)  # [1, h, w, 3], [1, dh, dw, 1]
-            vis = navigator.visual_tokens(p, rgb, depth, ncfg)[0]  # [H]
-            c, logits, _ = navigator.memory_step(p, c, vis, lang, ep.lang_mask, ncfg)
+            with student_scope():
+                vis = navigator.visual_tokens(p, rgb, depth, ncfg)[0]  # [H]
+                c, logits, _ = navigator.memory_step(p, c, vis, lang, ep.lang_mask, ncfg)
             logits = logits.astype(jnp.float32)  # [A]
             if student == "greedy":
                 a_stu = jnp.argmax(logits).astype(jnp.int32)
@@ -759,6 +772,8 @@ def _resumable_part(cfg: Mapping[str, Any]) -> dict[str, Any]:
     d = json.loads(json.dumps(cfg, default=str))
     for f in RESUMABLE_FIELDS:
         d.get("dagger", {}).pop(f, None)
+    if "dagger" in d:  # the value in checkpoints written before the field existed
+        d["dagger"].setdefault("matmul_precision", None)
     return d
 
 
@@ -806,17 +821,18 @@ _PHASE_ROLLOUTS: dict[tuple[Any, ...], tuple[nav.NavEnv, Callable]] = {}
 
 
 def phase_rollout(env: nav.NavEnv, ncfg: NavigatorConfig, ecfg: expert.ExpertConfig, decisions: int | None,
-                  student: str, temperature: float, pick: Callable) -> Callable:
+                  student: str, temperature: float, pick: Callable,
+                  matmul_precision: str | None = None) -> Callable:
     """``jit((params, pool, beta, iteration, key) -> (buffer rows [B, ...], rollout stats))``:
     ``pick`` the episodes, one mixture rollout (:func:`make_mixture_rollout`), its
     :func:`rollout_rows` and :func:`rollout_stats`. One per (env object, settings, ``pick``) in
     a process (the last few kept), so a repeated or resumed :func:`train` in the same process
     compiles no new rollout."""
-    key = (id(env), ncfg, ecfg, decisions, student, temperature, pick)
+    key = (id(env), ncfg, ecfg, decisions, student, temperature, pick, matmul_precision)
     hit = _PHASE_ROLLOUTS.get(key)
     if hit is not None and hit[0] is env:
         return hit[1]
-    rollout = make_mixture_rollout(env, ncfg, ecfg, decisions, student, temperature)
+    rollout = make_mixture_rollout(env, ncfg, ecfg, decisions, student, temperature, matmul_precision)
     a = ncfg.num_actions
 
     @jax.jit
@@ -840,9 +856,11 @@ def _run_phase(ph: Phase, n: int, st: RunState, roll: Callable, pool: Any, super
     k_roll, k_add, k_train = jax.random.split(key, 3)
     params, opt_state, buf = st.params, st.opt_state, st.buffer
     rec: dict[str, Any] = {"kind": ph.kind, "phase": n, "index": ph.index, "beta": ph.beta}
+    steps_scope = precision.matmul_precision_scope(dcfg.matmul_precision)  # the gradient steps
     if ph.kind == "supervised":
         batch, k_d = supervised_batch(supervised, k_train, dcfg.batch_size, ncfg.vision)
-        params, opt_state, stats = batch_step(params, opt_state, batch, k_d, ncfg, ocfg)
+        with steps_scope():
+            params, opt_state, stats = batch_step(params, opt_state, batch, k_d, ncfg, ocfg)
         rec.update(_train_record(jax.device_get(stats)))
     else:
         rows, rst = roll(params, pool, ph.beta, ph.index, k_roll)
@@ -850,12 +868,14 @@ def _run_phase(ph: Phase, n: int, st: RunState, roll: Callable, pool: Any, super
             if buf is None:
                 buf = buffer_init(rows, dcfg.buffer_capacity, dcfg.frame_dtype)
             buf = buffer_add(buf, rows, k_add, dcfg.buffer_mode)
-            params, opt_state, stats = train_from_buffer(params, opt_state, buf, k_train, ncfg, ocfg,
-                                                         dcfg.train_steps, dcfg.batch_size)
+            with steps_scope():
+                params, opt_state, stats = train_from_buffer(params, opt_state, buf, k_train, ncfg, ocfg,
+                                                             dcfg.train_steps, dcfg.batch_size)
             rec["buffer_size"] = int(jax.device_get(buf.size))
         else:  # imitation: one step on the fresh rollout itself
             batch = {k: rows[k] for k in TRAIN_KEYS}
-            params, opt_state, stats = batch_step(params, opt_state, batch, k_train, ncfg, ocfg)
+            with steps_scope():
+                params, opt_state, stats = batch_step(params, opt_state, batch, k_train, ncfg, ocfg)
         rec.update(_train_record(jax.device_get(stats)))
         rec.update({f"rollout_{k}" if k == "n_valid" else k: v for k, v in _to_host(rst).items()})
     rec["updates"] = int(jax.device_get(opt_state.step))
@@ -914,7 +934,8 @@ def train(
     if resume is not None:  # the configs first: a differing field is named before any array is read
         with open(os.path.join(resume, checkpoint.CONFIG_FILE)) as f:  # verified by latest
             check_resume_config(json.load(f), run_cfg, resume)
-    roll = phase_rollout(env, ncfg, ecfg, dcfg.decisions, dcfg.student, dcfg.temperature, pick)
+    roll = phase_rollout(env, ncfg, ecfg, dcfg.decisions, dcfg.student, dcfg.temperature, pick,
+                         dcfg.matmul_precision)
     os.makedirs(out_dir, exist_ok=True)
     if vocab is not None:
         shards.copy_file(vocab, os.path.join(out_dir, "vocab.txt"))

@@ -56,7 +56,6 @@ Returns a dict with ``params``, ``opt_state``, ``history`` (train records), ``va
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -64,7 +63,6 @@ import json
 import os
 import signal
 import time
-from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -77,6 +75,7 @@ from vln_jax.model import navigator
 from vln_jax.model.navigator import NavigatorConfig
 from vln_jax.model.nn import decay_mask
 from vln_jax.model.tokenizer import Tokenizer, train_vocab
+from vln_jax.precision import MATMUL_PRECISIONS, matmul_precision_scope  # noqa: F401 (re-exported)
 from vln_jax.train import checkpoint, optim, parallel
 from vln_jax.train import data as data_mod
 from vln_jax.train.config import OptimConfig
@@ -269,20 +268,6 @@ RESUME_KEYS: tuple[str, ...] = ("data_dir", "batch_size", "seed", "split", "val_
                                 "n_train", "n_val", "t_buckets", "t_max", "matmul_precision")
 # the value a key had in checkpoints written before it was recorded
 RESUME_DEFAULTS: dict[str, Any] = {"t_buckets": 1, "matmul_precision": None}
-
-
-MATMUL_PRECISIONS = ("highest", "tensorfloat32", "default")
-
-
-def matmul_precision_scope(name: str | None) -> Callable[[], contextlib.AbstractContextManager]:
-    """A factory of the context the train / validation steps run in: ``jax.default_matmul_precision``
-    for ``name``, or nothing (the process default) for None."""
-    if name is None:
-        return contextlib.nullcontext
-    if name not in MATMUL_PRECISIONS:
-        raise ValueError(f"matmul_precision={name!r}: accepted values are "
-                         f"{list(MATMUL_PRECISIONS)} or None (the process default)")
-    return lambda: jax.default_matmul_precision(name)
 
 
 def check_resume(saved: dict[str, Any], current: dict[str, Any], path: str) -> None:
