@@ -245,8 +245,10 @@ def test_matmul_precision_is_scoped_named_and_part_of_resume(tmp_path):
 
 
 def test_train_runs_its_steps_at_the_asked_precision(dataset, tmp_path, monkeypatch):
-    """The train and validation steps run under ``matmul_precision``; the run config records
-    it, and resuming that run at the process default is refused."""
+    """The train and validation steps run under ``matmul_precision`` whatever the caller's
+    precision is; the run config records it, and resuming that run at the process default is
+    refused. (The steps are asked for "highest" inside a "tensorfloat32" caller: the same
+    programs as this file's other runs, so nothing new compiles.)"""
     from vln_jax.train import checkpoint, loop
 
     seen = []
@@ -261,11 +263,12 @@ def test_train_runs_its_steps_at_the_asked_precision(dataset, tmp_path, monkeypa
     monkeypatch.setattr(loop, "eval_step", spy(loop.eval_step))
     out = str(tmp_path / "run")
     kw = {**KW, "ckpt_every": 1}
-    train(CFG, dataset, out, iterations=1, matmul_precision="tensorfloat32", **kw)
+    with jax.default_matmul_precision("tensorfloat32"):
+        train(CFG, dataset, out, iterations=1, matmul_precision="highest", **kw)
     assert {n for n, _ in seen} == {"train_step", "eval_step"}
-    assert {p for _, p in seen} == {"tensorfloat32"}
+    assert {p for _, p in seen} == {"highest"}
     with open(os.path.join(out, "config.json")) as f:
         run = json.load(f)["train"]
-    assert run["matmul_precision"] == run["matmul_precision_effective"] == "tensorfloat32"
-    with pytest.raises(checkpoint.CheckpointError, match="matmul_precision: checkpoint 'tensorfloat32'"):
+    assert run["matmul_precision"] == run["matmul_precision_effective"] == "highest"
+    with pytest.raises(checkpoint.CheckpointError, match="matmul_precision: checkpoint 'highest'"):
         train(CFG, dataset, out, iterations=2, **kw)
