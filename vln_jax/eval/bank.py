@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from vln_jax import precision
 from vln_jax.model import memory, navigator
 from vln_jax.model.navigator import NavigatorConfig
 from vln_jax.model.tokenizer import Tokenizer
@@ -59,10 +60,13 @@ def bank_episodes(ds: Any, train_seeds: list[int] | None, episodes: int,
 def bank_from_dataset(params: Any, ncfg: NavigatorConfig, tok: Tokenizer, data_dir: str, *,
                       train_seeds: list[int] | None = None, eval_seeds: list[int] | None = None,
                       episodes: int = 256, capacity: int = 4096, chunk: int = 32,
-                      render_batch: int = 256) -> tuple[memory.Bank, dict[str, Any]]:
+                      render_batch: int = 256,
+                      matmul_precision: str | None = None) -> tuple[memory.Bank, dict[str, Any]]:
     """``(bank, info)``: the long-term memory of the checkpoint ``params`` / ``ncfg`` from the
     native dataset ``data_dir`` (see the module docstring). ``info`` records the source, the
-    episode / step counts and the kept size, for the evaluation report."""
+    episode / step counts and the kept size, for the evaluation report. ``matmul_precision``
+    (``vln_jax.precision``): the navigator's feature pass only, as the evaluation rollout's
+    query tokens (frames are re-rendered at the process default)."""
     from vln_jax.data.shards import DatasetError
     from vln_jax.train import shard_data
 
@@ -77,12 +81,13 @@ def bank_from_dataset(params: Any, ncfg: NavigatorConfig, tok: Tokenizer, data_d
     eps, notes = bank_episodes(ds, train_seeds, episodes, eval_seeds)
     t_max = max(shard_data.fed_rows(e) for e in eps)
     feats, acts, valid = [], [], []
+    features = precision.scoped(navigator.episode_features, matmul_precision)
     for i in range(0, len(eps), chunk):
         sub = dataclasses.replace(ds, episodes=eps[i:i + chunk])
         arr = shard_data.encode_native(sub, tok, ncfg.vision, ncfg.language.max_len, ncfg.num_actions,
                                        t_max, render_batch=render_batch)
         b = arr.batch(np.arange(len(arr)))  # rgb [chunk, T, h, w, 3], depth [chunk, T, dh, dw, 1]
-        feats.append(navigator.episode_features(params, b["rgb"], b["depth"], ncfg))  # [chunk, T, H]
+        feats.append(features(params, b["rgb"], b["depth"], ncfg))  # [chunk, T, H]
         acts.append(arr.actions)
         valid.append(arr.valid)
     f = np.concatenate(feats)  # [E, T, H]

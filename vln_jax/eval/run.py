@@ -423,7 +423,8 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
                 bank, bank_doc = bank_from_dataset(
                     params, ncfg, tok, ecfg.bank, train_seeds=train_seeds,
                     eval_seeds=eval_seeds if ecfg.split != "seen" else None,
-                    episodes=ecfg.bank_episodes, capacity=ecfg.bank_capacity)
+                    episodes=ecfg.bank_episodes, capacity=ecfg.bank_capacity,
+                    matmul_precision=ecfg.matmul_precision)
             except BankError as e:
                 raise EvalError(str(e)) from None
             notes.extend(bank_doc.pop("notes"))
