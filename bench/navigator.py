@@ -1,8 +1,8 @@
 """Navigator training benchmark: JAX ``train_step`` vs PyTorch (eager, torch.compile), one run.
 
-    python -m experiments.benchmark navigator [--preset paper|small] [--batches 2,8,16]
+    python -m experiments.benchmark navigator [--preset paper|small] [--batches 2,8,16[,max]]
         [--steps 64] [--precision tf32|fp32|bf16] [--impls jax,torch_eager,torch_compile]
-        [--reps 5] [--warmup 2] [--budget-s S] [--out bench/results]
+        [--reps 5] [--warmup 2] [--budget-s S] [--memory-gib G] [--out bench/results]
 
 One training iteration = the full teacher-forced step of ``vln_jax.train.loop.train_step``
 (BERT once per episode, ResNet-18 + depth CNN on all B*T frames, T recurrent LXRT steps, masked
@@ -26,6 +26,16 @@ running ``--grace-s`` later (compiles are most of the time). A batch that does n
 ``bench/results/navigator_<device>.json`` after every row; a table is printed at the end.
 The source work trains at batch 2 with episodes of up to 3200 / 20 = 160 actions; 64 steps
 is the default length here (set ``--steps``).
+
+``max`` in ``--batches`` (after at least two numeric batches): the largest batch that fits,
+found without a compile per guess. JAX's peak memory is linear in the batch (activations of
+B x T frames; e.g. 7.8 / 31.8 / 58.9 GiB at B = 2 / 16 / 32 on an H200), so a least-squares
+line through the JAX rows measured so far (same precision) gives the largest multiple of
+``--max-multiple`` whose predicted peak stays under 97% of the JAX memory limit (the child's
+``bytes_limit``, or ``--memory-gib``); every impl runs at it, and if JAX does not fit, once more
+one multiple lower. The fit, the limit and the prediction vs the measured peak go to the JSON
+(``largest_batch``). JAX rows run with ``XLA_PYTHON_CLIENT_MEM_FRACTION=0.94`` unless it is set
+(each row has the GPU to itself; JAX's default 0.75 would cap it below PyTorch's reach).
 """
 
 from __future__ import annotations
@@ -44,6 +54,7 @@ PEAKS = {  # dense datasheet peaks, FLOP/s (SXM parts)
     "H200": {"fp32": 67e12, "tf32": 494.7e12, "bf16": 989.4e12},
 }
 JAX_PRECISION = {"fp32": "highest", "tf32": "tensorfloat32", "bf16": "default"}
+JAX_MEM_FRACTION = "0.94"  # of an isolated JAX row (XLA_PYTHON_CLIENT_MEM_FRACTION, unless set)
 IMPLS = ("jax", "torch_eager", "torch_compile")
 COLS = ("impl", "precision", "batch", "steps", "status", "iter_per_s", "episodes_per_s",
         "samples_per_s", "tflops", "mfu", "compile_s", "peak_gib", "loss")
@@ -65,6 +76,34 @@ def _row(impl: str, precision: str, batch: int, steps: int, step_s: float, flops
         "samples_per_s": batch * steps / step_s, "model_flops_per_iter": flops,
         "tflops": achieved / 1e12, "mfu": None if peak is None else achieved / peak,
     }
+
+
+def largest_batch_fit(rows: list[dict[str, Any]], precision: str, limit_gib: float | None,
+                      multiple: int = 4, margin: float = 0.97) -> dict[str, Any]:
+    """The largest batch predicted to fit (see the module docstring): ``{"status": "ok",
+    "batch", "predicted_peak_gib", "slope_gib_per_episode", "intercept_gib", "limit_gib",
+    "points"}``, or ``{"status": "no_fit", "error"}`` when fewer than two JAX batches of
+    ``precision`` have a peak, the limit is unknown, or the line does not grow with the batch."""
+    pts = sorted({(int(r["batch"]), float(r["peak_gib"])) for r in rows
+                  if r.get("impl") == "jax" and r.get("precision") == precision and r.get("status") == "ok"
+                  and r.get("peak_gib") is not None})
+    limit = limit_gib if limit_gib is not None else next(
+        (r["bytes_limit_gib"] for r in rows[::-1] if r.get("impl") == "jax" and r.get("bytes_limit_gib")), None)
+    base = {"points": [list(p) for p in pts], "limit_gib": limit, "margin": margin, "multiple": multiple}
+    if len({b for b, _ in pts}) < 2:
+        return {**base, "status": "no_fit", "error": f"needs JAX peaks at >= 2 batches of {precision}; has {pts}"}
+    if limit is None:
+        return {**base, "status": "no_fit", "error": "no memory limit (the device reports none: pass --memory-gib)"}
+    x = np.array([b for b, _ in pts], float)
+    y = np.array([g for _, g in pts], float)
+    slope, intercept = np.polyfit(x, y, 1)
+    if slope <= 0:
+        return {**base, "status": "no_fit", "error": f"peak memory does not grow with the batch ({pts})"}
+    b = int((margin * limit - intercept) // slope) // multiple * multiple
+    if b < 1:
+        return {**base, "status": "no_fit", "error": f"even batch {multiple} is predicted not to fit"}
+    return {**base, "status": "ok", "batch": b, "predicted_peak_gib": float(intercept + slope * b),
+            "slope_gib_per_episode": float(slope), "intercept_gib": float(intercept)}
 
 
 def _is_oom(e: BaseException) -> bool:
@@ -143,6 +182,8 @@ def _jax_row(cfg, ocfg, batch: int, steps: int, precision: str, reps: int, warmu
     stats = jax.devices()[0].memory_stats() or {}
     if "peak_bytes_in_use" in stats:
         row["peak_gib"] = stats["peak_bytes_in_use"] / 2**30
+    if "bytes_limit" in stats:
+        row["bytes_limit_gib"] = stats["bytes_limit"] / 2**30
     row.update(compile_s=compile_s, loss=float(out[2]["loss"]), min_step_s=float(min(ts)),
                devices=mesh.size)
     del params, opt, b, out, compiled
@@ -235,8 +276,10 @@ def run_row_isolated(args: argparse.Namespace, impl: str, precision: str, batch:
            "--reps", str(args.reps), "--warmup", str(args.warmup)]
     base = {"impl": impl, "precision": precision, "batch": batch, "steps": args.steps}
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ)
+    env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", JAX_MEM_FRACTION)  # the row has the GPU alone
     try:
-        out = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=timeout_s)
+        out = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=timeout_s, env=env)
     except subprocess.TimeoutExpired:
         return {**base, "status": "timeout", "error": f"row killed after {timeout_s:.0f} s"}
     for line in out.stdout.splitlines()[::-1]:
@@ -266,7 +309,11 @@ def speedups(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--preset", default="paper", choices=("paper", "small"))
-    ap.add_argument("--batches", default="2,8,16", help="comma-separated global batch sizes")
+    ap.add_argument("--batches", default="2,8,16",
+                    help="comma-separated global batch sizes; 'max' (last): the largest that fits")
+    ap.add_argument("--memory-gib", type=float, default=None,
+                    help="JAX memory limit for 'max' (default: the rows' reported bytes_limit)")
+    ap.add_argument("--max-multiple", type=int, default=4, help="'max' is a multiple of this")
     ap.add_argument("--steps", type=int, default=64, help="steps (actions) per episode")
     ap.add_argument("--precision", default="tf32", help="comma-separated: fp32, tf32, bf16")
     ap.add_argument("--impls", default=",".join(IMPLS), help=f"comma-separated of {IMPLS}")
@@ -295,7 +342,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(ROW_TAG + json.dumps(r), flush=True)
         return r
 
-    batches = [int(x) for x in args.batches.split(",") if x]
+    tokens = [x for x in args.batches.split(",") if x]
+    want_max = "max" in tokens
+    try:
+        batches = [int(x) for x in tokens if x != "max"]
+    except ValueError:
+        ap.error(f"--batches {args.batches!r}: integers, optionally followed by 'max'")
+    if want_max and len(set(batches)) < 2:
+        ap.error("--batches ...,max needs at least two numeric batches first (the memory fit)")
+    if args.max_multiple < 1:
+        ap.error("--max-multiple must be >= 1")
     precisions = [p for p in args.precision.split(",") if p]
     impls = [i for i in args.impls.split(",") if i]
     for p in precisions:
@@ -320,6 +376,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "config": {
             "preset": args.preset, "batches": batches, "steps": args.steps,
             "precisions": precisions, "impls": impls, "reps": args.reps, "warmup": args.warmup,
+            "largest_batch": want_max, "memory_gib": args.memory_gib, "max_multiple": args.max_multiple,
+            "jax_mem_fraction": os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION", JAX_MEM_FRACTION),
             "budget_s": args.budget_s, "isolated_rows": not args.in_process,
             "torch_compile": "per module (language, vision, step), default mode",
             "navigator": dataclasses.asdict(cfg), "optim": dataclasses.asdict(ocfg),
@@ -335,6 +393,27 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     rows: list[dict[str, Any]] = payload["rows"]
 
+    def run_largest(prec: str) -> dict[str, Any]:
+        """The 'max' rows of one precision: the fitted batch for every impl (JAX first), one
+        multiple lower if JAX does not fit there."""
+        fit = largest_batch_fit(rows, prec, args.memory_gib, args.max_multiple)
+        print(f"largest batch ({prec}): {fit}", flush=True)
+        if fit["status"] != "ok":
+            return fit
+        b = fit["batch"]
+        for attempt in range(2):
+            first = one(order[0], prec, b) if order[0] == "jax" else None
+            if first is not None and first.get("status") == "oom" and attempt == 0 and b > args.max_multiple:
+                b -= args.max_multiple
+                continue
+            if first is not None and first.get("status") == "ok":
+                fit["measured_peak_gib"] = first.get("peak_gib")
+            for impl in order[1 if first is not None else 0:]:
+                one(impl, prec, b)
+            break
+        fit["ran_batch"] = b
+        return fit
+
     def record(r: dict[str, Any]) -> None:
         rows.append(r)
         payload["speedups"] = speedups(rows)
@@ -345,12 +424,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     order = [i for i in ("jax", "torch_eager", "torch_compile") if i in impls]
     plan = [(i, p, b) for p in precisions for b in sorted(batches) for i in order]
     t_start = time.perf_counter()
-    for impl, prec, batch in plan:
+
+    def one(impl: str, prec: str, batch: int) -> dict[str, Any]:
         spent = time.perf_counter() - t_start
         if args.budget_s is not None and spent > args.budget_s:
-            record({"impl": impl, "precision": prec, "batch": batch, "steps": args.steps,
-                    "status": "skipped", "error": f"--budget-s {args.budget_s} spent"})
-            continue
+            r = {"impl": impl, "precision": prec, "batch": batch, "steps": args.steps,
+                 "status": "skipped", "error": f"--budget-s {args.budget_s} spent"}
+            record(r)
+            return r
         t_row = time.perf_counter()
         if args.in_process:
             r = run_row(args.preset, impl, prec, batch, args.steps, args.reps, args.warmup,
@@ -361,6 +442,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             r = run_row_isolated(args, impl, prec, batch, info["device_kind"], left)
         r["row_wall_s"] = time.perf_counter() - t_row
         record(r)
+        return r
+
+    for impl, prec, batch in plan:
+        one(impl, prec, batch)
+        if want_max and batch == max(batches) and impl == order[-1]:  # this precision's numeric rows done
+            payload.setdefault("largest_batch", {})[prec] = run_largest(prec)
+            write_result(args.name, payload, args.out)
+
     print_table(rows, COLS, f"navigator training ({args.preset}, T={args.steps}, {info['device_kind']})")
     if payload.get("speedups"):
         cols = ("precision", "batch", "jax_over_torch_eager", "jax_over_torch_compile")

@@ -6,6 +6,7 @@ import os
 
 import jax
 import numpy as np
+import pytest
 import torch  # noqa: F401,E402  (test extra: imported, never skipped)
 
 from vln_jax.model import navigator
@@ -80,3 +81,62 @@ def test_torch_step_inputs_have_one_layout_every_step():
         with torch.no_grad():
             model(x["ids"], x["lang_mask"], x["rgb"], x["depth"])
         assert len(seen) == 3 and all(s == seen[0] for s in seen), (b, seen)
+
+
+def test_largest_batch_fit_from_measured_peaks():
+    """'max' in --batches: a line through the JAX peaks of one precision (here session 21's
+    H200 tf32 rows, 7.74 / 31.8 / 58.9 GiB at B = 2 / 16 / 32) and the memory limit give the
+    largest multiple of 4 under 97% of it (B = 36 at a 74.8 GiB limit, an H100 at a 0.94 memory
+    fraction: B = 40 is predicted at 72.6 GiB, just over); too few points, no limit or a flat
+    line say why."""
+    from bench.navigator import largest_batch_fit
+
+    rows = [{"impl": "jax", "precision": "tf32", "status": "ok", "batch": b, "peak_gib": g, "bytes_limit_gib": 74.8}
+            for b, g in ((2, 7.74), (16, 31.8), (32, 58.9))]
+    rows += [{"impl": "torch_eager", "precision": "tf32", "status": "ok", "batch": 64, "peak_gib": 1.0},
+             {"impl": "jax", "precision": "bf16", "status": "ok", "batch": 64, "peak_gib": 1.0},
+             {"impl": "jax", "precision": "tf32", "status": "oom", "batch": 64}]
+    fit = largest_batch_fit(rows, "tf32", None)
+    slope, intercept = np.polyfit([2, 16, 32], [7.74, 31.8, 58.9], 1)
+    expect = int((0.97 * 74.8 - intercept) // slope) // 4 * 4
+    assert fit["status"] == "ok" and fit["batch"] == expect == 36 and fit["limit_gib"] == 74.8
+    assert fit["predicted_peak_gib"] == pytest.approx(intercept + slope * 36) and fit["predicted_peak_gib"] < 0.97 * 74.8
+    assert intercept + slope * 40 > 0.97 * 74.8
+    assert largest_batch_fit(rows, "tf32", 131.0, multiple=8)["batch"] == int((0.97 * 131 - intercept) // slope) // 8 * 8
+    assert "needs JAX peaks at >= 2 batches" in largest_batch_fit(rows[:1], "tf32", 80.0)["error"]
+    no_limit = [{k: v for k, v in r.items() if k != "bytes_limit_gib"} for r in rows]
+    assert "pass --memory-gib" in largest_batch_fit(no_limit, "tf32", None)["error"]
+    flat = [dict(r, peak_gib=5.0) for r in rows[:3]]
+    assert "does not grow" in largest_batch_fit(flat, "tf32", 80.0)["error"]
+
+
+def test_max_batch_needs_two_numeric_batches(capsys):
+    from bench import navigator as bench_nav
+
+    with pytest.raises(SystemExit):
+        bench_nav.main(["--batches", "16,max", "--out", "/nonexistent"])
+    assert "at least two numeric batches" in capsys.readouterr().err
+
+
+def test_max_rows_run_the_fitted_batch_and_step_down_once_on_oom(tmp_path, monkeypatch):
+    """The 'max' plan with a stand-in for the rows (peak 4 + 2 GiB per episode, JAX OOM above
+    batch 24): fitted B = 28 under a 64 GiB limit (29.0 at 97%), JAX does not fit, so every impl runs at 24."""
+    from bench import navigator as bench_nav
+
+    ran = []
+
+    def fake_row(preset, impl, prec, batch, steps, reps, warmup, kind):  # noqa: ANN001, ANN202
+        ran.append((impl, batch))
+        if impl == "jax" and batch > 24:
+            return {"impl": impl, "precision": prec, "batch": batch, "steps": steps, "status": "oom"}
+        return {"impl": impl, "precision": prec, "batch": batch, "steps": steps, "status": "ok",
+                "iter_per_s": 10.0 / batch, "peak_gib": 4.0 + 2.0 * batch, "bytes_limit_gib": 64.0}
+
+    monkeypatch.setattr(bench_nav, "run_row", fake_row)
+    payload = bench_nav.main(["--preset", "small", "--batches", "2,8,max", "--impls", "jax,torch_eager",
+                              "--in-process", "--out", str(tmp_path)])
+    assert ran == [("jax", 2), ("torch_eager", 2), ("jax", 8), ("torch_eager", 8),
+                   ("jax", 28), ("jax", 24), ("torch_eager", 24)]
+    lb = json.load(open(tmp_path / "navigator_cpu.json"))["largest_batch"]["tf32"]
+    assert lb["batch"] == 28 and lb["ran_batch"] == 24 and lb["measured_peak_gib"] == 52.0
+    assert payload["largest_batch"]["tf32"] == lb
