@@ -246,30 +246,6 @@ def run(setup, tmp_path_factory):
     return env, eps, ncfg, OCFG, out, _train(setup, out)
 
 
-def test_student_forward_at_the_asked_precision_physics_at_the_default(setup):
-    """``matmul_precision="tensorfloat32"``: the student's convs / matmuls in the mixture rollout
-    (language once, then per step the visual token and the LXRT step; the scan body appears once
-    in the jaxpr) trace at TF32 ("HIGH"), and the rest (MJX, renderer, expert, frame resizing)
-    keeps the process default ("HIGHEST", tests/conftest.py)."""
-    env, eps, ncfg = setup
-    params = jax.eval_shape(lambda k: navigator.init(k, ncfg), jax.random.key(0))
-    roll = D.make_mixture_rollout(env, ncfg, decisions=T, matmul_precision="tensorfloat32")
-    counts = helpers.dot_precisions(jax.make_jaxpr(roll)(params, eps, 0.5, jax.random.key(1)))
-
-    def student(params, ids, lang_mask, rgb, depth):  # noqa: ANN001, ANN202
-        p = navigator.compute_params(params, ncfg)
-        lang = navigator.encode_language(p, ids, lang_mask, ncfg)
-        vis = navigator.visual_tokens(p, rgb, depth, ncfg)[0]
-        return navigator.memory_step(p, navigator.init_carry(lang, ncfg), vis, lang, lang_mask, ncfg)
-
-    vc = ncfg.vision
-    rgb = jnp.zeros((1, vc.image_height, vc.image_width, 3))
-    depth = jnp.zeros((1, vc.depth_height, vc.depth_width, 1))
-    forward = helpers.dot_precisions(jax.make_jaxpr(student)(params, eps.ids[0], eps.lang_mask[0], rgb, depth))
-    assert set(forward) == {"HIGHEST"} and forward["HIGHEST"] > 0
-    assert counts.get("HIGH") == forward["HIGHEST"] and counts.get("HIGHEST", 0) > 0, (counts, forward)
-
-
 def test_run_writes_log_plot_and_checkpoints(run):
     _, _, ncfg, ocfg, out, res = run
     with open(os.path.join(out, D.LOG_FILE)) as f:
@@ -489,3 +465,28 @@ def test_buffer_file_round_trip_bfloat16(tmp_path):
     assert back.data["rgb"].dtype == jnp.bfloat16 and int(back.size) == 2 and int(back.seen) == 2
     for a, b in zip(jax.tree.leaves(buf), jax.tree.leaves(back), strict=True):
         assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+
+
+def test_student_forward_at_the_asked_precision_physics_at_the_default(setup):
+    """``matmul_precision="tensorfloat32"``: the student's convs / matmuls in the mixture rollout
+    (language once, then per step the visual token and the LXRT step; the scan body appears once
+    in the jaxpr) trace at TF32 ("HIGH"), and the rest (MJX, renderer, expert, frame resizing)
+    keeps the process default ("HIGHEST", tests/conftest.py). (Last in the file: the physics'
+    traces of the runs above are reused.)"""
+    env, eps, ncfg = setup
+    params = jax.eval_shape(lambda k: navigator.init(k, ncfg), jax.random.key(0))
+    roll = D.make_mixture_rollout(env, ncfg, decisions=T, matmul_precision="tensorfloat32")
+    counts = helpers.dot_precisions(jax.make_jaxpr(roll)(params, eps, 0.5, jax.random.key(1)))
+
+    def student(params, ids, lang_mask, rgb, depth):  # noqa: ANN001, ANN202
+        p = navigator.compute_params(params, ncfg)
+        lang = navigator.encode_language(p, ids, lang_mask, ncfg)
+        vis = navigator.visual_tokens(p, rgb, depth, ncfg)[0]
+        return navigator.memory_step(p, navigator.init_carry(lang, ncfg), vis, lang, lang_mask, ncfg)
+
+    vc = ncfg.vision
+    rgb = jnp.zeros((1, vc.image_height, vc.image_width, 3))
+    depth = jnp.zeros((1, vc.depth_height, vc.depth_width, 1))
+    forward = helpers.dot_precisions(jax.make_jaxpr(student)(params, eps.ids[0], eps.lang_mask[0], rgb, depth))
+    assert set(forward) == {"HIGHEST"} and forward["HIGHEST"] > 0
+    assert counts.get("HIGH") == forward["HIGHEST"] and counts.get("HIGHEST", 0) > 0, (counts, forward)
