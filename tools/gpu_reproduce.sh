@@ -11,6 +11,8 @@
 # TRAIN_PRECISION [tensorfloat32] train_navigator --matmul-precision (gpu_env.sh makes the process
 # default "highest" for the physics; at highest the 869 run trained at 14.5 episodes/s on an H100,
 # 1.1 s per BS=16 x T=148 step, session 24; the tf32 benchmark step suggests ~1.7x that),
+# EVAL_PRECISION [TRAIN_PRECISION] evaluate --matmul-precision for the navigator (its forward in
+# the closed-loop rollout only; physics and rendering stay float32),
 # TBUCKETS [1] length buckets for training (train_navigator --t-buckets; 3 pads 869 episodes
 # to 70 steps on average instead of 157, but compiles the step 3 times: worth it for long runs),
 # AGENTS [oracle forward random] (AGENTS= : the navigator alone), GEN_ARGS [] config overrides for both datasets (e.g.
@@ -37,6 +39,7 @@ E=${E:-1000} BS=${BS:-16} NAV=${NAV:-paper} WORLD=${WORLD:-paper} GEN_B=${GEN_B:
 EVAL_B=${EVAL_B:-1024} TRAIN_HOUSES=${TRAIN_HOUSES:-64} EVAL_HOUSES=${EVAL_HOUSES:-16}
 AGENTS=${AGENTS-oracle forward random} WORK=${WORK:-/tmp/repro} STEPS=${STEPS:-gen train eval}
 TBUCKETS=${TBUCKETS:-1} TRAIN_PRECISION=${TRAIN_PRECISION:-tensorfloat32}
+EVAL_PRECISION=${EVAL_PRECISION:-$TRAIN_PRECISION}
 # JAX's default pool is 75% of the card (60 GB of an H100). The paper train step at BS=16 and
 # T=148 (padding to the longest episode) sends B*T=2368 frames through ResNet-18 at once: B=32 x
 # T=64 (2048 frames) peaked at 58.9 GiB, so expect ~68 GiB. Each part runs alone: give it 94%.
@@ -97,7 +100,8 @@ fi
 wants eval || exit 0
 if [ -e "$WORK/.done_train" ]; then  # a stopped run's checkpoint is not the trained navigator
   step eval_navigator python -m experiments.evaluate --checkpoint "$run" --data "$unseen" --split unseen \
-    --episodes "$E" --batch "$EVAL_B" --out "$out/eval_navigator" --videos 1 --maps 2 --no-progress
+    --episodes "$E" --batch "$EVAL_B" --out "$out/eval_navigator" --videos 1 --maps 2 \
+    --matmul-precision "$EVAL_PRECISION" --no-progress
 fi
 for a in $AGENTS; do
   step "eval_$a" python -m experiments.evaluate --agent "$a" --data "$unseen" --split unseen \
