@@ -12,6 +12,7 @@ training step rate, NOTES.md session 24), as PyTorch's cuDNN convs do by default
 from __future__ import annotations
 
 import contextlib
+import functools
 from collections.abc import Callable
 
 import jax
@@ -43,10 +44,9 @@ def scoped(fn: Callable, name: str | None) -> Callable:
     if name is None:
         return fn
 
+    @functools.wraps(fn)
     def wrapped(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
         with scope():
             return fn(*args, **kwargs)
 
-    wrapped.__name__ = getattr(fn, "__name__", "scoped")
-    wrapped.__doc__ = getattr(fn, "__doc__", None)
     return wrapped
