@@ -46,6 +46,8 @@ import sys
 import time
 from dataclasses import dataclass
 
+from vln_jax.precision import MATMUL_PRECISIONS  # names only: jax is not imported
+
 ROWS = ("baseline", "dagger", "short_long", "topological", "combined")
 TASKS = ("r2r", "long_horizon")
 EVAL_SPLIT = {"r2r": "unseen", "long_horizon": "long_horizon"}
@@ -113,7 +115,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--eval-houses", type=int, default=16)
     ap.add_argument("--bank-episodes", type=int, default=256)
     ap.add_argument("--policy", default="auto", help="locomotion policy: auto | standing | PATH.npz")
-    ap.add_argument("--matmul-precision", default=None, choices=("highest", "tensorfloat32", "default"),
+    ap.add_argument("--matmul-precision", default=None, choices=MATMUL_PRECISIONS,
                     help="the navigator's matmul / conv precision in training, DAgger and evaluation "
                          "(default: the runners' float32 'highest'); the physics keep float32")
     ap.add_argument("--dry-run", action="store_true", help="print the steps, run nothing")

@@ -31,6 +31,8 @@ import argparse
 import os
 import sys
 
+from vln_jax.precision import MATMUL_PRECISIONS  # names only: jax is not imported
+
 
 def parse(argv: list[str]):  # noqa: ANN201
     ap = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__,
@@ -52,7 +54,7 @@ def parse(argv: list[str]):  # noqa: ANN201
     ap.add_argument("--bank", default="", help="a memory navigator's long-term bank: its native training dataset")
     ap.add_argument("--bank-episodes", type=int, default=256, help="bank episodes (in the checkpoint's training houses)")
     ap.add_argument("--bank-capacity", type=int, default=4096, help="bank entries (evenly spaced valid steps)")
-    ap.add_argument("--matmul-precision", default=None, choices=("highest", "tensorfloat32", "default"),
+    ap.add_argument("--matmul-precision", default=None, choices=MATMUL_PRECISIONS,
                     help="the navigator's matmul / conv precision in the rollout (default: the process's "
                          "float32 'highest'; physics and rendering keep it). tensorfloat32: TF32 on a GPU")
     ap.add_argument("--no-progress", action="store_true")

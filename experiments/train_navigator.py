@@ -37,6 +37,8 @@ from __future__ import annotations
 import argparse
 import os
 
+from vln_jax.precision import MATMUL_PRECISIONS  # names only: jax is not imported
+
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
@@ -56,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
                          "in every episode folder)")
     ap.add_argument("--precision", default="float32", choices=("float32", "bfloat16"),
                     help="matmul dtype (bfloat16: mixed precision, float32 master weights)")
-    ap.add_argument("--matmul-precision", default=None, choices=("highest", "tensorfloat32", "default"),
+    ap.add_argument("--matmul-precision", default=None, choices=MATMUL_PRECISIONS,
                     help="float32 matmul / conv precision of the train and validation steps only "
                          "(default: the process default, JAX_DEFAULT_MATMUL_PRECISION); "
                          "tensorfloat32: TF32 on Ampere / Hopper GPUs, as PyTorch's cuDNN convs")

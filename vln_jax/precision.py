@@ -15,16 +15,18 @@ import contextlib
 import functools
 from collections.abc import Callable
 
-import jax
+from vln_jax.config import ConfigError
 
 MATMUL_PRECISIONS = ("highest", "tensorfloat32", "default")
 
 
 def check_matmul_precision(name: str | None, field: str = "matmul_precision") -> str | None:
     """``name`` if it is one of :data:`MATMUL_PRECISIONS` or None (the process default); a
-    ``ValueError`` naming ``field`` and the accepted values otherwise."""
+    :class:`ConfigError` (a ``ValueError``) naming ``field`` and the accepted values otherwise.
+    (This module imports jax only when a scope is made, so runners can read the names at
+    argument-parsing time.)"""
     if name is not None and name not in MATMUL_PRECISIONS:
-        raise ValueError(f"{field}={name!r}: accepted values are {list(MATMUL_PRECISIONS)} "
+        raise ConfigError(f"{field}={name!r}: accepted values are {list(MATMUL_PRECISIONS)} "
                          f"or None (the process default)")
     return name
 
@@ -35,6 +37,8 @@ def matmul_precision_scope(name: str | None) -> Callable[[], contextlib.Abstract
     the traced code itself."""
     if check_matmul_precision(name) is None:
         return contextlib.nullcontext
+    import jax
+
     return lambda: jax.default_matmul_precision(name)
 
 

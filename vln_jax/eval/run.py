@@ -94,10 +94,7 @@ class EvalConfig:
         _check_int(self, "seed", 0, 2**31 - 1)
         _check_int(self, "bank_episodes", 1, 10**6)
         _check_int(self, "bank_capacity", 1, 1 << 20)
-        try:
-            check_matmul_precision(self.matmul_precision, "eval.matmul_precision")
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
+        check_matmul_precision(self.matmul_precision, "eval.matmul_precision")
         if self.matmul_precision is not None and self.agent != "navigator":
             raise ConfigError(f"eval.matmul_precision={self.matmul_precision!r}: only the navigator agent has "
                               f"matmuls to scope (agent={self.agent!r})")

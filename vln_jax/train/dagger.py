@@ -209,10 +209,7 @@ class DaggerConfig:
                               f"needs an integer >= 1 (the supervised pre-training steps)")
         _check_int(self, "ckpt_every", 0, 10**9)
         _check_int(self, "seed", 0, 2**31 - 1)
-        try:
-            precision.check_matmul_precision(self.matmul_precision, "dagger.matmul_precision")
-        except ValueError as e:
-            raise ConfigError(str(e)) from None
+        precision.check_matmul_precision(self.matmul_precision, "dagger.matmul_precision")
 
     @property
     def needs_supervised(self) -> bool:
