@@ -35,7 +35,9 @@ line through the JAX rows measured so far (same precision) gives the largest mul
 ``bytes_limit``, or ``--memory-gib``); every impl runs at it, and if JAX does not fit, once more
 one multiple lower. The fit, the limit and the prediction vs the measured peak go to the JSON
 (``largest_batch``). JAX rows run with ``XLA_PYTHON_CLIENT_MEM_FRACTION=0.94`` unless it is set
-(each row has the GPU to itself; JAX's default 0.75 would cap it below PyTorch's reach).
+(each row has the GPU to itself; JAX's default 0.75 would cap it below PyTorch's reach), and
+preallocate that pool (``XLA_PYTHON_CLIENT_PREALLOCATE=true`` unless set; the parent, which runs
+no rows, does not): grown on demand, the pool could not place B = 36's 59 GiB temp buffer.
 """
 
 from __future__ import annotations
@@ -55,6 +57,11 @@ PEAKS = {  # dense datasheet peaks, FLOP/s (SXM parts)
 }
 JAX_PRECISION = {"fp32": "highest", "tf32": "tensorfloat32", "bf16": "default"}
 JAX_MEM_FRACTION = "0.94"  # of an isolated JAX row (XLA_PYTHON_CLIENT_MEM_FRACTION, unless set)
+# An isolated JAX row preallocates its pool (unless the caller set XLA_PYTHON_CLIENT_PREALLOCATE):
+# growing it on demand leaves earlier regions' free space unusable for one big allocation. Session
+# 26, H100, B = 36: the train step's 59.02 GiB temp buffer failed to allocate under a 74.8 GiB
+# limit with ~8 GiB of parameters and inputs live, after a 200 s compile.
+_PREALLOCATE_GIVEN = os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE")
 IMPLS = ("jax", "torch_eager", "torch_compile")
 COLS = ("impl", "precision", "batch", "steps", "status", "iter_per_s", "episodes_per_s",
         "samples_per_s", "tflops", "mfu", "compile_s", "peak_gib", "loss")
@@ -278,6 +285,8 @@ def run_row_isolated(args: argparse.Namespace, impl: str, precision: str, batch:
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ)
     env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", JAX_MEM_FRACTION)  # the row has the GPU alone
+    if impl == "jax":
+        env["XLA_PYTHON_CLIENT_PREALLOCATE"] = _PREALLOCATE_GIVEN or "true"
     try:
         out = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=timeout_s, env=env)
     except subprocess.TimeoutExpired:
@@ -378,6 +387,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "precisions": precisions, "impls": impls, "reps": args.reps, "warmup": args.warmup,
             "largest_batch": want_max, "memory_gib": args.memory_gib, "max_multiple": args.max_multiple,
             "jax_mem_fraction": os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION", JAX_MEM_FRACTION),
+            "jax_preallocate": os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] if args.in_process
+            else _PREALLOCATE_GIVEN or "true",
             "budget_s": args.budget_s, "isolated_rows": not args.in_process,
             "torch_compile": "per module (language, vision, step), default mode",
             "navigator": dataclasses.asdict(cfg), "optim": dataclasses.asdict(ocfg),

@@ -20,9 +20,11 @@
 # are re-rendered from them). Logs, stats, the training run's plots / config and every
 # evaluation report go under OUT; a summary of the headline numbers is printed at the end.
 # DEADLINE_S []: seconds this script may run (e.g. 540 in a 600 s call). Each part then runs
-# under `timeout --preserve-status`: SIGTERM GRACE_S [120] s before the part's share ends
-# (training checkpoints the step in flight and exits 143; a rerun resumes there), SIGKILL at
-# its end (137), 20 s kept for packing.
+# under `timeout --preserve-status`: SIGTERM a grace before the part's share ends, SIGKILL at
+# its end (137), 20 s kept for packing. Training's grace is GRACE_S [120] (it checkpoints the
+# step in flight and exits 143; a rerun resumes there); generation's and evaluation's is
+# EVAL_GRACE_S [10]: a stopped evaluation starts over when rerun (session 26 lost a call to a
+# 120 s grace that stopped the navigator's evaluation 160 s into a 279 s share; it needed 133 s).
 # The generated shards (a few MB: poses and labels, frames are re-rendered) are copied to
 # OUT/datasets with their .done markers, so a later call can carry them and skip generation:
 # WORK=<carried copy> STEPS="train eval".
@@ -45,8 +47,8 @@ EVAL_PRECISION=${EVAL_PRECISION:-$TRAIN_PRECISION}
 # T=64 (2048 frames) peaked at 58.9 GiB, so expect ~68 GiB. Each part runs alone: give it 94%.
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.94}
 mkdir -p "$out" "$WORK"
-t_script=$(date +%s) GRACE_S=${GRACE_S:-120}
-for v in DEADLINE_S GRACE_S; do
+t_script=$(date +%s) GRACE_S=${GRACE_S:-120} EVAL_GRACE_S=${EVAL_GRACE_S:-10}
+for v in DEADLINE_S GRACE_S EVAL_GRACE_S; do
   if [ -n "${!v:-}" ] && ! [[ ${!v} =~ ^[0-9]+$ ]]; then echo "$v=${!v}: must be whole seconds"; exit 2; fi
 done
 train=$WORK/train_$n unseen=$WORK/unseen_$E run=$WORK/nav_${NAV}_$n
@@ -54,20 +56,22 @@ train=$WORK/train_$n unseen=$WORK/unseen_$E run=$WORK/nav_${NAV}_$n
 wants() { [[ " $STEPS " == *" $1 "* ]]; }  # wants PART: is PART in STEPS
 
 step() {  # step NAME CMD...: run CMD with its log in OUT/NAME.log; print rc, seconds, log tail
-  local name=$1 t0
+  local name=$1 t0 grace=$EVAL_GRACE_S
   shift
+  [ "$name" = train ] && grace=$GRACE_S
   if [ -e "$WORK/.done_$name" ]; then echo "$name: done in an earlier call"; return 0; fi
   t0=$(date +%s)
   local limit=()
   if [ -n "${DEADLINE_S:-}" ]; then  # this part's share: what is left, less 20 s for packing
     local left=$(( t_script + DEADLINE_S - t0 - 20 ))
-    if [ $left -lt $(( GRACE_S + 30 )) ]; then echo "$name: skipped, ${left} s left of DEADLINE_S=$DEADLINE_S"; return 1; fi
-    limit=(timeout --preserve-status -s TERM -k "$GRACE_S" $(( left - GRACE_S )))
+    if [ $left -lt $(( grace + 30 )) ]; then echo "$name: skipped, ${left} s left of DEADLINE_S=$DEADLINE_S"; return 1; fi
+    limit=(timeout --preserve-status -s TERM -k "$grace" $(( left - grace )))
   fi
   "${limit[@]}" "$@" > "$out/$name.log" 2>&1
   local rc=$?
   local why=""
   [ $rc -eq 143 ] && why=" (stopped by SIGTERM; a rerun resumes)"
+  [ $rc -eq 143 ] && [[ $name == eval_* ]] && why=" (stopped by SIGTERM; a rerun starts it over)"
   [ $rc -eq 137 ] && why=" (killed)"
   echo "$name rc=$rc$why $(( $(date +%s) - t0 )) s"
   tail -3 "$out/$name.log"

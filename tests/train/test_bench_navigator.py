@@ -140,3 +140,32 @@ def test_max_rows_run_the_fitted_batch_and_step_down_once_on_oom(tmp_path, monke
     lb = json.load(open(tmp_path / "navigator_cpu.json"))["largest_batch"]["tf32"]
     assert lb["batch"] == 28 and lb["ran_batch"] == 24 and lb["measured_peak_gib"] == 52.0
     assert payload["largest_batch"]["tf32"] == lb
+
+
+def test_isolated_jax_rows_preallocate_their_pool(monkeypatch):
+    """An isolated JAX row's child preallocates its memory pool at the 0.94 fraction (grown on
+    demand, the pool could not place B = 36's 59 GiB temp buffer on an H100, session 26); torch
+    rows and a caller's own setting are left alone."""
+    import argparse
+    import subprocess
+
+    from bench import navigator as bench_nav
+
+    seen = {}
+
+    def fake_run(cmd, env, **_):  # noqa: ANN001, ANN202
+        seen[cmd[cmd.index("--_row") + 1].split(",")[0]] = env
+        return subprocess.CompletedProcess(cmd, 0, stdout=bench_nav.ROW_TAG + '{"status": "ok"}', stderr="")
+
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    monkeypatch.setenv("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # what main sets for the parent
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_MEM_FRACTION", raising=False)
+    args = argparse.Namespace(preset="small", steps=2, reps=1, warmup=0)
+    for impl in ("jax", "torch_eager"):
+        assert bench_nav.run_row_isolated(args, impl, "tf32", 2, "cpu", None) == {"status": "ok"}
+    assert seen["jax"]["XLA_PYTHON_CLIENT_PREALLOCATE"] == "true"
+    assert seen["jax"]["XLA_PYTHON_CLIENT_MEM_FRACTION"] == bench_nav.JAX_MEM_FRACTION == "0.94"
+    assert seen["torch_eager"]["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+    monkeypatch.setattr(bench_nav, "_PREALLOCATE_GIVEN", "false")  # the caller asked for growth
+    bench_nav.run_row_isolated(args, "jax", "tf32", 2, "cpu", None)
+    assert seen["jax"]["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
