@@ -17,6 +17,7 @@ from vln_jax.viz.topdown import draw_house  # noqa: E402
 from vln_jax.world.scene import House  # noqa: E402
 
 ACTION_NAMES = ("stop", "forward", "left", "right")  # env action order
+BAR_LABELS = ("stop", "fwd", "left", "right")  # fit under a bar of the probabilities panel
 PANEL = 224  # pixels per video panel
 
 
@@ -69,7 +70,7 @@ def probs_panel(probs: np.ndarray, action: int, size: int = PANEL) -> np.ndarray
         top = int(size - 40 - p * (size - 70))
         col = (220, 60, 60) if k == action else (90, 120, 200)
         cv2.rectangle(img, (x, top), (x + bw, size - 40), col, -1)
-        cv2.putText(img, ACTION_NAMES[k][:4], (x, size - 22), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1)
+        cv2.putText(img, BAR_LABELS[k], (x, size - 22), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1)
         cv2.putText(img, f"{p:.2f}", (x, top - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
     return img
 
