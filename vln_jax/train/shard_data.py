@@ -25,7 +25,8 @@ bytes per pixel) or per batch when drawn (:class:`RerenderRows`, for datasets la
 
 Tokens come from the shards (row 0 of ``tokens`` / ``token_mask``, the whole instruction) and
 so use the dataset's ``vocab.txt``; when the navigator's ``max_len`` differs from the dataset's,
-the instruction text is re-encoded with that same vocab.
+the instruction text is re-encoded with that same vocab, and with a pretrained encoder's vocab
+(``reencode_tokens``, ``loop.train(language_init="minilm")``) always with that one.
 
 Depth normalisation (:func:`depth_normalisation`): mean and std over every pixel of the fed
 observations of the training split, from the per-frame ``depth_stats`` columns (min, max, mean,
@@ -169,15 +170,20 @@ def depth_normalisation(episodes: Sequence[S.Episode], t_max: int | None = None)
     return {"mean": mean, "std": std, "frames": int(len(m))}
 
 
-def episode_tokens(ep: S.Episode, tok: Tokenizer, max_len: int) -> tuple[np.ndarray, np.ndarray, bool]:
+def episode_tokens(ep: S.Episode, tok: Tokenizer, max_len: int,
+                   reencode: bool = False) -> tuple[np.ndarray, np.ndarray, bool]:
     """``(ids [max_len] int32, mask [max_len] bool, truncated)`` of the episode's instruction:
     the shard's tokens (row 0) when their length is ``max_len``, else the instruction text
-    re-encoded with the dataset's vocab ``tok``."""
+    re-encoded with the dataset's vocab ``tok``. ``reencode``: ``tok`` is another vocab (e.g. a
+    pretrained language encoder's), so the text is always encoded with it."""
     ids, mask = ep.fields["tokens"][0], ep.fields["token_mask"][0].astype(bool)
     where = f"episode {ep.index} ({ep.shard})"
     if int(mask.sum()) < 3:  # [CLS] ... [SEP]
         raise ValueError(f"{where}: empty instruction tokens (token_mask row 0 has {int(mask.sum())} "
                          f"entries; the dataset was written without a tokenizer?)")
+    if reencode:
+        enc = tok.encode(ep.instruction, max_len=max_len)
+        return enc.ids, enc.mask, bool(enc.truncated)
     if int(ids.max()) >= tok.vocab_size:
         raise ValueError(f"{where}: token id {int(ids.max())} >= the dataset vocab's {tok.vocab_size} ids")
     if ids.shape[0] == max_len:
@@ -251,8 +257,11 @@ def encode_native(
     rows_per_group: int = 8192,
     frames: str = "auto",
     frame_memory_gib: float = 32.0,
+    reencode_tokens: bool = False,
 ) -> data_mod.EpisodeArrays:
     """Every episode of ``ds`` -> padded tokens / labels and a frame source (module docstring).
+    ``reencode_tokens``: ``tokenizer`` is not the dataset's vocab; every instruction is encoded
+    with it (:func:`episode_tokens`).
 
     ``frames``: ``"memory"`` re-renders every fed observation now (``render_batch`` cameras per
     call, ``rows_per_group`` rows at a time) and holds them raw in a
@@ -271,7 +280,7 @@ def encode_native(
     n_trunc = 0
     for i, e in enumerate(eps):
         where = f"episode {e.index} ({e.shard})"
-        ids[i], lmask[i], tr = episode_tokens(e, tokenizer, max_len)
+        ids[i], lmask[i], tr = episode_tokens(e, tokenizer, max_len, reencode_tokens)
         n_trunc += int(tr)
         t = fed_rows(e, t_max)
         actions[i, :t] = navigator_labels(e.actions[:t], num_actions, where)
