@@ -15,9 +15,12 @@ space, turns at walls); in ``furnished`` it measures forward tracking and falls 
 corridors rather than pressed into a wall, and equals ``forward`` on the flat floor.
 Observation noise and pushes are off. Reported per row (after a ``--warmup`` s start-up that
 only counts towards falls; envs that fell are dropped from the velocity statistics, and so are
-the steps on which a robot touches house geometry: a robot walking into a wall cannot track
-0.6 m/s, and the furnished condition tests that the gait stays upright and tracks the command
-in the free space between walls; ``blocked_frac`` reports the share left out):
+the steps on which a robot touches house geometry and the ``--contact-recovery`` s (default: the
+warm-up) after each touch: a robot walking into a wall cannot track 0.6 m/s, and one just off
+it is stopped there, rebounding, as at the start; the furnished condition tests that the gait
+stays upright and tracks the command in the free space between walls; ``blocked_frac`` and
+``recovering_frac`` report the shares left out, ``tracking_err_contact_only`` the error with
+only the touching steps left out, the rule before session 26):
   tracking_err   moving commands: |mean tracked velocity - cmd| / |cmd| (forward: body vx;
                  turns: body yaw rate), for switching averaged over the three commands by the
                  steps each was in force (the response lag after every switch counts)
@@ -210,6 +213,13 @@ class Stats(NamedTuple):
     wz_abs: jax.Array  # [4] sum of |yaw rate|, rad/s
     step_err: jax.Array  # [4] sum of |tracked - cmd| / |cmd| (0 for stand)
     blocked: jax.Array  # [4] env-steps left out because the robot touched house geometry
+    # [4] env-steps left out within the recovery window after a touch (not touching any more)
+    recovering: jax.Array | None = None
+    # the same sums under the contact-only rule (recovering steps counted): the metric before
+    # session 26, kept to compare in the same run
+    n_contact_only: jax.Array | None = None  # [4]
+    vx_contact_only: jax.Array | None = None  # [4]
+    wz_contact_only: jax.Array | None = None  # [4]
 
 
 class Carry(NamedTuple):
@@ -223,6 +233,7 @@ class Carry(NamedTuple):
     t: jax.Array  # [] int32 control steps done
     key: jax.Array  # PRNG key of the switching schedule
     stats: Stats
+    since_contact: jax.Array  # [B] int32 control steps since the robot last touched the house
 
 
 class EnvBatch(NamedTuple):
@@ -236,7 +247,10 @@ class EnvBatch(NamedTuple):
 
 def _zero_stats() -> Stats:
     z = jnp.zeros(N_CMD, jnp.float32)
-    return Stats(z, z, z, z, z, z, z, z)
+    return Stats(*([z] * len(Stats._fields)))
+
+
+NEVER_TOUCHED = 1 << 30  # since_contact of a robot that has not touched the house
 
 
 def make_reset(env: E.JoystickEnv):
@@ -258,6 +272,7 @@ def make_reset(env: E.JoystickEnv):
             t=jnp.int32(0),
             key=k_run,
             stats=_zero_stats(),
+            since_contact=jnp.full(b, NEVER_TOUCHED, jnp.int32),
         )
         return carry, EnvBatch(
             s.info["domain"], s.info["boxes"], modes == SWITCHING, modes == STEERED
@@ -266,8 +281,14 @@ def make_reset(env: E.JoystickEnv):
     return reset
 
 
-def make_rollout(env: E.JoystickEnv, warmup_steps: int = 0):
+def make_rollout(env: E.JoystickEnv, warmup_steps: int = 0, recover_steps: int | None = None):
     """jitted rollout(params, carry, batch, n_steps, use_policy) -> carry.
+
+    Velocity statistics leave out the steps on which a robot touches house geometry and the
+    ``recover_steps`` (default ``warmup_steps``) after each touch: a robot that walked into a
+    wall is stopped there, rebounding, as it was at the start (session 26, CPU, 64 envs,
+    furnished forward: the 5 steps after a touch ran at 0.06 m/s on average and held most of
+    the 14% tracking error of the contact-only rule; steps > 25 after any touch, 4.9%).
 
     One control step per env: obs = ``policy_observation`` (noise free), action = policy(obs)
     (or the held home ctrl when ``use_policy`` is False: bare physics), joint targets clipped
@@ -288,6 +309,7 @@ def make_rollout(env: E.JoystickEnv, warmup_steps: int = 0):
     cos_tilt = float(np.cos(np.deg2rad(cfg.max_tilt_deg)))
     scale = float(cfg.action_scale)
     proxy_ids = jnp.asarray(world.proxy_ids, jnp.int32)  # [K]
+    recover = int(warmup_steps if recover_steps is None else recover_steps)
 
     def touches_house(data) -> jax.Array:
         """[] bool: some robot geom penetrates a house proxy (wall / furniture)."""
@@ -333,8 +355,11 @@ def make_rollout(env: E.JoystickEnv, warmup_steps: int = 0):
             fell = c.fell | fell_now
             fell_env = c.fell_env | jax.vmap(env._fell)(data)
             blocked = jax.vmap(touches_house)(data)  # [B] pressed against a wall / furniture
+            since = jnp.where(blocked, 0, jnp.minimum(c.since_contact, NEVER_TOUCHED - 1) + 1)  # [B]
             counted = ~fell & (c.t >= warmup_steps)  # [B]
-            ok = counted & ~blocked  # velocity statistics only in free space
+            free = counted & ~blocked  # the contact-only rule
+            recovering = free & (since <= recover)  # [B] just off a wall
+            ok = free & ~recovering  # velocity statistics only in free space
             vx, vy, wz = linvel[:, 0], linvel[:, 1], gyro[:, 2]
             tracked = jnp.where(idx == 0, vx, wz)
             target = jnp.where(idx == 0, cmd[:, 0], cmd[:, 2])
@@ -345,10 +370,12 @@ def make_rollout(env: E.JoystickEnv, warmup_steps: int = 0):
             vals = jnp.where(ok[:, None], vals, 0.0)  # (a fallen env may hold NaNs)
             onehot = jax.nn.one_hot(idx, N_CMD, dtype=jnp.float32)  # [B, 4]
             sums = jnp.einsum("bk,bv->vk", onehot, vals)  # [7, 4]
-            n_blocked = jnp.einsum("bk,b->k", onehot, (counted & blocked).astype(jnp.float32))
-            sums = jnp.concatenate([sums, n_blocked[None]], 0)  # [8, 4]
+            extra = jnp.stack([counted & blocked, recovering, free,
+                               jnp.where(free, vx, 0.0), jnp.where(free, wz, 0.0)], -1)  # [B, 5]
+            extra = jnp.einsum("bk,bv->vk", onehot, extra.astype(jnp.float32))  # [5, 4]
+            sums = jnp.concatenate([sums, extra], 0)  # [12, 4]
             stats = Stats(*(s + d for s, d in zip(c.stats, sums)))
-            return Carry(data, act, idx, fell, fell_env, c.t + 1, key, stats), None
+            return Carry(data, act, idx, fell, fell_env, c.t + 1, key, stats, since), None
 
         carry, _ = jax.lax.scan(body, carry, None, length=n_steps)
         return carry
@@ -364,6 +391,18 @@ def divisor_chunk(steps: int, chunk: int) -> int:
     return chunk
 
 
+def contact_only_tracking_err(s: Stats, table: np.ndarray) -> float:
+    """The moving commands' tracking error with only the touching steps left out (the rule
+    before session 26), weighted by steps as ``tracking_err``; NaN without counted steps."""
+    n = s.n_contact_only
+    ks = [k for k in range(3) if n[k] > 0]
+    if not ks:
+        return float("nan")
+    errs = [abs(s.vx_contact_only[0] / n[0] - table[0, 0]) / abs(table[0, 0]) if k == 0 else
+            abs(s.wz_contact_only[k] / n[k] - table[k, 2]) / abs(table[k, 2]) for k in ks]
+    return float(sum(n[k] * e for k, e in zip(ks, errs)) / n[ks].sum())
+
+
 def summarize(
     stats: Stats, fell: np.ndarray, fell_env: np.ndarray, mode: str, table: np.ndarray
 ) -> dict[str, Any]:
@@ -372,6 +411,7 @@ def summarize(
     table = np.asarray(table, np.float64)
     n = s.n
     tot = max(n.sum(), 1.0)
+    rec = 0.0 if s.recovering is None else float(s.recovering.sum())  # recovery-window steps
     mean = lambda x, k: float(x[k] / n[k]) if n[k] > 0 else float("nan")  # noqa: E731
     row: dict[str, Any] = {
         "counted_env_steps": int(n.sum()),
@@ -379,9 +419,11 @@ def summarize(
         "falls": float(np.mean(fell)),
         "falls_env": float(np.mean(fell_env)),
         # share of post-warm-up alive env-steps left out of the velocity statistics because the
-        # robot touched house geometry (0 on the flat floor)
-        "blocked_frac": float(s.blocked.sum() / max(n.sum() + s.blocked.sum(), 1.0)),
+        # robot touched house geometry (0 on the flat floor; recovering_frac: just after a touch)
+        "blocked_frac": float(s.blocked.sum() / max(n.sum() + s.blocked.sum() + rec, 1.0)),
     }
+    if s.recovering is not None:  # left out within the recovery window after a touch
+        row["recovering_frac"] = float(rec / max(n.sum() + s.blocked.sum() + rec, 1.0))
     per = {}
     for k, name in enumerate(MODES[:N_CMD]):
         if n[k] == 0:
@@ -425,6 +467,8 @@ def summarize(
             row["mean_yaw_rate_rad_s"] = per[mode]["mean_yaw_rate_rad_s"]
     else:
         row["tracking_err"] = float("nan")  # every env fell before the warm-up ended
+    if s.n_contact_only is not None and mode != "stand":
+        row["tracking_err_contact_only"] = contact_only_tracking_err(s, table)
     checks = {
         "drift": row["drift_m_s"] <= TARGETS["drift_m_s"],
         "falls": row["falls"] <= TARGETS["falls"],
@@ -491,7 +535,8 @@ def quality_part(args, params, envs, payload, table) -> list[dict]:
     if warm >= steps:
         raise SystemExit(f"--warmup {args.warmup} s must be shorter than --seconds {args.seconds}")
     chunk = divisor_chunk(steps, args.chunk)
-    rollout = make_rollout(next(iter(envs.values())), warmup_steps=warm)
+    recover = int(round(args.contact_recovery / dt))
+    rollout = make_rollout(next(iter(envs.values())), warmup_steps=warm, recover_steps=recover)
     rows: list[dict] = []
     payload["quality"] = rows
     compiled = None
@@ -624,6 +669,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=1.0,
         help="quality: seconds from standstill not counted in velocity statistics",
     )
+    p.add_argument(
+        "--contact-recovery",
+        type=float,
+        default=None,
+        help="quality: seconds after a touch of house geometry not counted in velocity "
+        "statistics (default: --warmup; 0: the contact-only rule)",
+    )
     p.add_argument("--chunk", type=int, default=250, help="control steps per jitted scan")
     p.add_argument("--commands", default=",".join(MODES), help=f"quality: subset of {MODES}")
     p.add_argument(
@@ -659,6 +711,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1")
     if args.seconds <= 0 or args.warmup < 0:
         p.error(f"--seconds {args.seconds} must be > 0 and --warmup {args.warmup} >= 0")
+    if args.contact_recovery is None:
+        args.contact_recovery = args.warmup
+    if args.contact_recovery < 0:
+        p.error(f"--contact-recovery {args.contact_recovery} must be >= 0 seconds")
     if not args.batches or min(args.batches) < 1:
         p.error(f"--batches {args.batches}: must be positive ints")
     if args.houses is not None and args.houses < 0:
@@ -706,6 +762,7 @@ def main(argv: list[str] | None = None) -> None:
                 "condition",
                 "command",
                 "tracking_err",
+                "tracking_err_contact_only",
                 "forward_tracking_err",
                 "step_err",
                 "drift_m_s",
@@ -714,6 +771,7 @@ def main(argv: list[str] | None = None) -> None:
                 "falls",
                 "falls_env",
                 "blocked_frac",
+                "recovering_frac",
                 "pass",
                 "env_steps_per_s",
             ],

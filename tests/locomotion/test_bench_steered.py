@@ -88,3 +88,23 @@ def test_summarize_steered_row():
     assert row["blocked_frac"] == pytest.approx(5 / 105)
     assert row["pass_tracking"] is False and row["pass"] is False  # 12% > 10%
     assert "mean_vx_m_s" not in row
+
+
+def test_summarize_reports_the_contact_only_rule_beside_the_recovery_rule():
+    """``tracking_err`` leaves out the recovery window after a touch; the contact-only error
+    (the rule before session 26) and the share of recovering steps are reported beside it."""
+    table = np.asarray([[0.6, 0, 0], [0, 0, 0.5], [0, 0, -0.5], [0, 0, 0]], np.float32)
+    z = np.zeros(4)
+    stats = L.Stats(
+        n=np.asarray([90.0, 0, 0, 0]), vx=np.asarray([90 * 0.6, 0, 0, 0]),  # free steps: exact
+        vy_abs=z, wz=z, speed=z, wz_abs=z, step_err=z, blocked=np.asarray([60.0, 0, 0, 0]),
+        recovering=np.asarray([30.0, 0, 0, 0]),
+        n_contact_only=np.asarray([120.0, 0, 0, 0]),
+        vx_contact_only=np.asarray([90 * 0.6 + 30 * 0.06, 0, 0, 0]),  # + 30 rebounding steps
+        wz_contact_only=z,
+    )
+    row = L.summarize(stats, np.zeros(4, bool), np.zeros(4, bool), "forward", table)
+    assert row["tracking_err"] == pytest.approx(0.0, abs=1e-6) and row["pass_tracking"]
+    assert row["tracking_err_contact_only"] == pytest.approx(1 - (54 + 1.8) / 120 / 0.6)
+    assert row["recovering_frac"] == pytest.approx(30 / 180)  # of every counted step
+    assert row["blocked_frac"] == pytest.approx(60 / 180)
