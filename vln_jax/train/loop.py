@@ -478,10 +478,9 @@ def train(
                 f"{out_dir}: its run was trained with language_init={prev!r}, now {language_init!r} "
                 f"(train_navigator --language-init); use the run's setting or a new --out folder")
     if language_init is not None:
-        bert_params, lcfg, pre_vocab, info["language_init_source"] = pretrained_language(
+        pretrained, lcfg, pre_vocab, info["language_init_source"] = pretrained_language(
             language_init, cfg.language.max_len)
         cfg = dataclasses.replace(cfg, language=lcfg)
-        pretrained = bert_params
     if native:
         from vln_jax.train import shard_data
 
