@@ -16,7 +16,9 @@
 # TBUCKETS [1] length buckets for training (train_navigator --t-buckets; 3 pads 869 episodes
 # to 70 steps on average instead of 157, but compiles the step 3 times: worth it for long runs),
 # AGENTS [oracle forward random] (AGENTS= : the navigator alone), GEN_ARGS [] config overrides for both datasets (e.g.
-# "task.min_distance=1.0 task.max_distance=2.5" for a quick CPU check), WORK [/tmp/repro] where the shards go (not sent back: frames
+# "task.min_distance=1.0 task.max_distance=2.5" for a quick CPU check), TRAIN_ARGS [] more
+# train_navigator flags (e.g. "--lr 1e-4"; for a variant use its own WORK copy and OUT, since the
+# run folder and the .done markers live there), WORK [/tmp/repro] where the shards go (not sent back: frames
 # are re-rendered from them). Logs, stats, the training run's plots / config and every
 # evaluation report go under OUT; a summary of the headline numbers is printed at the end.
 # DEADLINE_S []: seconds this script may run (e.g. 540 in a 600 s call). Each part then runs
@@ -95,7 +97,7 @@ fi
 if wants train; then
   step train python -m experiments.train_navigator --data "$train" --out "$run" --preset "$NAV" \
     --iterations "$iters" --batch-size "$BS" --t-buckets "$TBUCKETS" \
-    --matmul-precision "$TRAIN_PRECISION" --no-progress
+    --matmul-precision "$TRAIN_PRECISION" --no-progress $TRAIN_ARGS
   mkdir -p "$out/train"
   for f in log.jsonl loss.png actions.png confusion.json config.json; do
     cp "$run/$f" "$out/train/" 2>/dev/null
