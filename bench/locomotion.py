@@ -253,6 +253,14 @@ def _zero_stats() -> Stats:
 NEVER_TOUCHED = 1 << 30  # since_contact of a robot that has not touched the house
 
 
+def contact_window(blocked: jax.Array, since_prev: jax.Array, recover: int) -> tuple[jax.Array, jax.Array]:
+    """One control step of the contact bookkeeping, per env [B]: ``since`` (steps since the
+    robot last touched the house: 0 while touching, ``NEVER_TOUCHED`` if it never has) and
+    ``recovering`` (not touching, but within ``recover`` steps of the last touch)."""
+    since = jnp.where(blocked, 0, jnp.minimum(since_prev, NEVER_TOUCHED - 1) + 1)  # [B]
+    return since, ~blocked & (since <= recover)
+
+
 def make_reset(env: E.JoystickEnv):
     """jitted (key, modes [B] int32 in 0..4) -> (Carry, EnvBatch) via ``env.reset``."""
 
@@ -355,10 +363,10 @@ def make_rollout(env: E.JoystickEnv, warmup_steps: int = 0, recover_steps: int |
             fell = c.fell | fell_now
             fell_env = c.fell_env | jax.vmap(env._fell)(data)
             blocked = jax.vmap(touches_house)(data)  # [B] pressed against a wall / furniture
-            since = jnp.where(blocked, 0, jnp.minimum(c.since_contact, NEVER_TOUCHED - 1) + 1)  # [B]
+            since, off_wall = contact_window(blocked, c.since_contact, recover)  # [B], [B]
             counted = ~fell & (c.t >= warmup_steps)  # [B]
             free = counted & ~blocked  # the contact-only rule
-            recovering = free & (since <= recover)  # [B] just off a wall
+            recovering = counted & off_wall  # [B] just off a wall
             ok = free & ~recovering  # velocity statistics only in free space
             vx, vy, wz = linvel[:, 0], linvel[:, 1], gyro[:, 2]
             tracked = jnp.where(idx == 0, vx, wz)

@@ -108,3 +108,19 @@ def test_summarize_reports_the_contact_only_rule_beside_the_recovery_rule():
     assert row["tracking_err_contact_only"] == pytest.approx(1 - (54 + 1.8) / 120 / 0.6)
     assert row["recovering_frac"] == pytest.approx(30 / 180)  # of every counted step
     assert row["blocked_frac"] == pytest.approx(60 / 180)
+
+
+def test_contact_window_counts_steps_since_the_last_touch():
+    """Touching at steps 1 and 5 with a 2-step recovery window: steps 2-3 and 6 are recovering,
+    a robot that never touched stays at NEVER_TOUCHED, and recover=0 is the contact-only rule."""
+    touches = [False, True, False, False, False, True, False]
+    for recover, want in ((2, [0, 0, 1, 1, 0, 0, 1]), (0, [0] * 7)):
+        since = jnp.full(2, L.NEVER_TOUCHED, jnp.int32)
+        got, sinces = [], []
+        for b in touches:
+            since, rec = L.contact_window(jnp.asarray([b, False]), since, recover)
+            got.append(int(rec[0]))
+            sinces.append(int(since[0]))
+            assert int(since[1]) == L.NEVER_TOUCHED and not bool(rec[1])
+        assert got == want, (recover, got)
+    assert sinces == [L.NEVER_TOUCHED, 0, 1, 2, 3, 0, 1]
