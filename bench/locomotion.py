@@ -399,16 +399,19 @@ def divisor_chunk(steps: int, chunk: int) -> int:
     return chunk
 
 
-def contact_only_tracking_err(s: Stats, table: np.ndarray) -> float:
-    """The moving commands' tracking error with only the touching steps left out (the rule
-    before session 26), weighted by steps as ``tracking_err``; NaN without counted steps."""
-    n = s.n_contact_only
-    ks = [k for k in range(3) if n[k] > 0]
-    if not ks:
+def command_tracking_errs(vx: np.ndarray, wz: np.ndarray, n: np.ndarray,
+                          table: np.ndarray) -> dict[int, float]:
+    """Per moving command k (0 forward, 1-2 turns) with counted steps: |mean tracked - cmd| /
+    |cmd| from the sums ``vx`` / ``wz`` [4] over ``n`` [4] steps (forward: body vx; turns: yaw rate)."""
+    return {k: abs((vx[k] if k == 0 else wz[k]) / n[k] - table[k, 0 if k == 0 else 2])
+            / abs(table[k, 0 if k == 0 else 2]) for k in range(3) if n[k] > 0}
+
+
+def weighted_tracking_err(errs: dict[int, float], n: np.ndarray) -> float:
+    """The commands' errors weighted by their counted steps (NaN without any)."""
+    if not errs:
         return float("nan")
-    errs = [abs(s.vx_contact_only[0] / n[0] - table[0, 0]) / abs(table[0, 0]) if k == 0 else
-            abs(s.wz_contact_only[k] / n[k] - table[k, 2]) / abs(table[k, 2]) for k in ks]
-    return float(sum(n[k] * e for k, e in zip(ks, errs)) / n[ks].sum())
+    return float(sum(n[k] * e for k, e in errs.items()) / sum(n[k] for k in errs))
 
 
 def summarize(
@@ -433,6 +436,7 @@ def summarize(
     if s.recovering is not None:  # left out within the recovery window after a touch
         row["recovering_frac"] = float(rec / max(n.sum() + s.blocked.sum() + rec, 1.0))
     per = {}
+    errs = command_tracking_errs(s.vx, s.wz, n, table)
     for k, name in enumerate(MODES[:N_CMD]):
         if n[k] == 0:
             continue
@@ -442,11 +446,8 @@ def summarize(
             "mean_yaw_rate_rad_s": mean(s.wz, k),
             "drift_m_s": mean(s.vy_abs, k),
         }
-        if k == 0:
-            d["tracking_err"] = abs(d["mean_vx_m_s"] - table[0, 0]) / abs(table[0, 0])
-        elif k < 3:
-            d["tracking_err"] = abs(d["mean_yaw_rate_rad_s"] - table[k, 2]) / abs(table[k, 2])
         if k < 3:
+            d["tracking_err"] = errs[k]
             d["step_err"] = mean(s.step_err, k)
         else:
             d["speed_m_s"] = mean(s.speed, k)
@@ -460,10 +461,7 @@ def summarize(
             per["stand"]["abs_yaw_rate_rad_s"] if "stand" in per else float("nan")
         )
     elif moving:
-        w = n[moving] / n[moving].sum()
-        row["tracking_err"] = float(
-            sum(wi * per[MODES[k]]["tracking_err"] for wi, k in zip(w, moving))
-        )
+        row["tracking_err"] = weighted_tracking_err(errs, n)
         row["step_err"] = float(s.step_err[moving].sum() / n[moving].sum())
         if mode == "forward_steered":
             row["forward_tracking_err"] = (
@@ -476,7 +474,9 @@ def summarize(
     else:
         row["tracking_err"] = float("nan")  # every env fell before the warm-up ended
     if s.n_contact_only is not None and mode != "stand":
-        row["tracking_err_contact_only"] = contact_only_tracking_err(s, table)
+        row["tracking_err_contact_only"] = weighted_tracking_err(
+            command_tracking_errs(s.vx_contact_only, s.wz_contact_only, s.n_contact_only, table),
+            s.n_contact_only)
     checks = {
         "drift": row["drift_m_s"] <= TARGETS["drift_m_s"],
         "falls": row["falls"] <= TARGETS["falls"],
