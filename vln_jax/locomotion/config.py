@@ -237,6 +237,9 @@ class PPOConfig:
     value_hidden_layer_sizes: tuple[int, ...] = (512, 256, 128)
     activation: str = "swish"
     privileged_critic: bool = True  # value net reads obs["privileged_state"]
+    # "sagittal": the policy is left-right symmetric by construction (locomotion/symmetry.py);
+    # the value net stays unconstrained
+    policy_symmetry: str = "none"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -270,6 +273,10 @@ class PPOConfig:
         if self.activation not in ACTIVATIONS:
             raise ConfigError(
                 f"ppo.activation={self.activation!r}: must be one of {list(ACTIVATIONS)}"
+            )
+        if self.policy_symmetry not in ("none", "sagittal"):
+            raise ConfigError(
+                f"ppo.policy_symmetry={self.policy_symmetry!r}: must be one of ['none', 'sagittal']"
             )
         _check_int(self, "seed", 0)
 

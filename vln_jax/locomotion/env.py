@@ -27,18 +27,12 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
+from vln_jax.locomotion import policy as policy_lib
 from vln_jax.locomotion.config import REWARD_TERMS, LocomotionConfig
 from vln_jax.world import physics, robot
 
-# (name, size) in order; the policy observation "state".
-OBS_LAYOUT: tuple[tuple[str, int], ...] = (
-    ("gyro", 3),  # rad/s, trunk angular velocity, body frame (+noise)
-    ("gravity", 3),  # unit gravity direction in the body frame (+noise)
-    ("joint_pos", 12),  # rad, q - HOME_JOINTS (+noise)
-    ("joint_vel", 12),  # rad/s (+noise)
-    ("last_action", 12),  # previous action in [-1, 1]
-    ("command", 3),  # (vx m/s, vy m/s, yaw rate rad/s), body frame
-)
+# (name, size) in order; the policy observation "state" (defined beside the policy, brax-free)
+OBS_LAYOUT: tuple[tuple[str, int], ...] = policy_lib.OBS_LAYOUT
 # the critic's "privileged_state": the policy observation followed by these (noise free)
 PRIVILEGED_EXTRA: tuple[tuple[str, int], ...] = (
     ("gyro_clean", 3),

@@ -5,8 +5,10 @@ File format (``.npz``, written atomically, never pickle):
   kernel_{i} [in, out], bias_{i} [out]   the policy MLP, i = 0 .. L-1 (last: 2 * 12 outputs,
                                           the tanh-normal's loc and pre-softplus scale)
   meta_json [bytes] uint8      JSON: format, layer_sizes, activation, action_scale, obs_size,
-                               obs_layout, home_ctrl, action_size
+                               obs_layout, home_ctrl, action_size, symmetry ("none" when absent)
 The deterministic action is ``tanh(loc)``, as brax's ``make_inference_fn(deterministic=True)``.
+With ``symmetry`` "sagittal" the logits are the MLP's symmetrised under the left-right
+reflection (``symmetry.symmetrize``), as in training.
 A ``<name>.config.json`` with the full training config is written beside it by train.py.
 """
 
@@ -23,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vln_jax.locomotion import symmetry as sym
 from vln_jax.world import robot
 
 FORMAT = "vln_jax.locomotion.policy/1"
@@ -45,20 +48,47 @@ class PolicyFileNotFoundError(PolicyFileError, FileNotFoundError):
 
 @dataclasses.dataclass(frozen=True)
 class PolicyParams:
-    """Policy weights; ``activation`` is static (pytree metadata)."""
+    """Policy weights; ``activation`` and ``symmetry`` are static (pytree metadata).
+
+    ``symmetry`` "sagittal": the policy is left-right symmetric by construction, for the
+    observation layout ``env.OBS_LAYOUT`` (the only one a sagittal file is written with)."""
 
     obs_mean: jax.Array  # [N]
     obs_std: jax.Array  # [N]
     kernels: tuple[jax.Array, ...]  # [in_i, out_i]
     biases: tuple[jax.Array, ...]  # [out_i]
     activation: str = "swish"
+    symmetry: str = "none"
 
 
 jax.tree_util.register_dataclass(
     PolicyParams,
     data_fields=["obs_mean", "obs_std", "kernels", "biases"],
-    meta_fields=["activation"],
+    meta_fields=["activation", "symmetry"],
 )
+
+# (name, size) in order: the policy observation obs["state"] (env.OBS_LAYOUT is this one)
+OBS_LAYOUT: tuple[tuple[str, int], ...] = (
+    ("gyro", 3),  # rad/s, trunk angular velocity, body frame (+noise)
+    ("gravity", 3),  # unit gravity direction in the body frame (+noise)
+    ("joint_pos", 12),  # rad, q - HOME_JOINTS (+noise)
+    ("joint_vel", 12),  # rad/s (+noise)
+    ("last_action", 12),  # previous action in [-1, 1]
+    ("command", 3),  # (vx m/s, vy m/s, yaw rate rad/s), body frame
+)
+OBS_PERM, OBS_SIGN = sym.obs_reflection(OBS_LAYOUT)  # [45], [45]
+
+
+def mlp_logits(params: PolicyParams, obs: jax.Array) -> jax.Array:
+    """obs [..., N] raw -> the MLP's tanh-normal logits [..., 24] (normalised inside)."""
+    act = ACTIVATIONS[params.activation]
+    x = (obs - params.obs_mean) / params.obs_std  # [..., N]
+    n = len(params.kernels)
+    for i, (w, b) in enumerate(zip(params.kernels, params.biases)):
+        x = x @ w + b
+        if i < n - 1:
+            x = act(x)
+    return x
 
 
 def policy(params: PolicyParams, obs: jax.Array) -> jax.Array:
@@ -66,13 +96,10 @@ def policy(params: PolicyParams, obs: jax.Array) -> jax.Array:
 
     Jittable and vmappable (``jax.vmap(policy, in_axes=(None, 0))``).
     """
-    act = ACTIVATIONS[params.activation]
-    x = (obs - params.obs_mean) / params.obs_std  # [N]
-    n = len(params.kernels)
-    for i, (w, b) in enumerate(zip(params.kernels, params.biases)):
-        x = x @ w + b
-        if i < n - 1:
-            x = act(x)
+    if params.symmetry == "sagittal":
+        x = sym.symmetrize(lambda o: mlp_logits(params, o), obs, OBS_PERM, OBS_SIGN)
+    else:
+        x = mlp_logits(params, obs)  # [24]
     loc = x[..., : x.shape[-1] // 2]  # [12]
     return jnp.tanh(loc)
 
@@ -83,9 +110,11 @@ def joint_targets(action: jax.Array, action_scale: float) -> jax.Array:
 
 
 def from_brax(
-    normalizer_params: Any, policy_params: Any, activation: str, obs_key: str = "state"
+    normalizer_params: Any, policy_params: Any, activation: str, obs_key: str = "state",
+    symmetry: str = "none",
 ) -> PolicyParams:
-    """PolicyParams from brax PPO's (normalizer_params, policy_params) (flax dicts)."""
+    """PolicyParams from brax PPO's (normalizer_params, policy_params) (flax dicts);
+    ``symmetry``: how the brax network was built (train.network_factory)."""
     mean, std = normalizer_params.mean, normalizer_params.std
     if isinstance(mean, dict):
         mean, std = mean[obs_key], std[obs_key]
@@ -94,7 +123,8 @@ def from_brax(
     kernels = tuple(jnp.asarray(layers[k]["kernel"], jnp.float32) for k in names)
     biases = tuple(jnp.asarray(layers[k]["bias"], jnp.float32) for k in names)
     return PolicyParams(
-        jnp.asarray(mean, jnp.float32), jnp.asarray(std, jnp.float32), kernels, biases, activation
+        jnp.asarray(mean, jnp.float32), jnp.asarray(std, jnp.float32), kernels, biases, activation,
+        sym.check_symmetry(symmetry),
     )
 
 
@@ -104,6 +134,7 @@ def save_policy(path: str, params: PolicyParams, meta: dict[str, Any]) -> None:
     meta.update(
         format=FORMAT,
         activation=params.activation,
+        symmetry=params.symmetry,
         obs_size=int(np.shape(params.obs_mean)[0]),
         layer_sizes=[int(np.shape(k)[1]) for k in params.kernels],
         action_size=int(np.shape(params.kernels[-1])[1]) // 2,
@@ -199,5 +230,19 @@ def load_policy(path: str, obs_size: int | None = None) -> tuple[PolicyParams, d
         raise PolicyFileError(
             f"locomotion policy file {path}: unknown activation {meta['activation']!r}"
         )
-    params = PolicyParams(jnp.asarray(mean), jnp.asarray(std), kernels, biases, meta["activation"])
+    symmetry = meta.get("symmetry", "none")
+    if symmetry not in sym.SYMMETRIES:
+        raise PolicyFileError(
+            f"locomotion policy file {path}: unknown symmetry {symmetry!r} (accepted "
+            f"{list(sym.SYMMETRIES)})"
+        )
+    layout = [tuple(b) for b in meta.get("obs_layout", OBS_LAYOUT)]
+    if symmetry == "sagittal" and layout != [tuple(b) for b in OBS_LAYOUT]:
+        raise PolicyFileError(
+            f"locomotion policy file {path}: a sagittal-symmetric policy needs the observation "
+            f"layout {list(OBS_LAYOUT)}, the file has {layout}"
+        )
+    params = PolicyParams(
+        jnp.asarray(mean), jnp.asarray(std), kernels, biases, meta["activation"], symmetry
+    )
     return params, meta

@@ -22,15 +22,18 @@ import numpy as np
 
 from vln_jax.locomotion import env as env_lib
 from vln_jax.locomotion import policy as policy_lib
+from vln_jax.locomotion import symmetry
 from vln_jax.locomotion.config import REWARD_TERMS, LocomotionTrainConfig, save_json, to_dict
 
 
 def network_factory(cfg: LocomotionTrainConfig):  # noqa: ANN201
+    """brax ``network_factory`` for ``ppo.train``: its PPO networks, with the policy made
+    left-right symmetric when ``cfg.ppo.policy_symmetry`` is "sagittal"."""
     from brax.training.agents.ppo import networks as ppo_networks
     from flax import linen
 
     acts = {"swish": linen.swish, "relu": linen.relu, "tanh": linen.tanh, "elu": linen.elu}
-    return functools.partial(
+    make = functools.partial(
         ppo_networks.make_ppo_networks,
         policy_hidden_layer_sizes=tuple(cfg.ppo.policy_hidden_layer_sizes),
         value_hidden_layer_sizes=tuple(cfg.ppo.value_hidden_layer_sizes),
@@ -38,6 +41,31 @@ def network_factory(cfg: LocomotionTrainConfig):  # noqa: ANN201
         policy_obs_key="state",
         value_obs_key="privileged_state" if cfg.ppo.privileged_critic else "state",
     )
+    if cfg.ppo.policy_symmetry == "none":
+        return make
+    return lambda *args, **kwargs: sagittal_policy(make(*args, **kwargs))
+
+
+def sagittal_policy(nets, obs_key: str = "state"):  # noqa: ANN001, ANN201
+    """brax PPONetworks whose policy logits are ``symmetry.symmetrize``d: the raw observation is
+    reflected before brax's normaliser, so the policy equals ``policy.policy`` with symmetry
+    "sagittal" on the same (normaliser, MLP) params. Same params as the plain network."""
+    import dataclasses
+
+    from brax.training import networks as brax_networks
+
+    inner = nets.policy_network
+
+    def apply(processor_params, policy_params, obs):  # noqa: ANN001, ANN202
+        def logits(state):  # noqa: ANN001, ANN202
+            o = dict(obs, **{obs_key: state}) if isinstance(obs, dict) else state
+            return inner.apply(processor_params, policy_params, o)
+
+        state = obs[obs_key] if isinstance(obs, dict) else obs
+        return symmetry.symmetrize(logits, state, policy_lib.OBS_PERM, policy_lib.OBS_SIGN)
+
+    sym_net = brax_networks.FeedForwardNetwork(init=inner.init, apply=apply)
+    return dataclasses.replace(nets, policy_network=sym_net)
 
 
 def policy_meta(cfg: LocomotionTrainConfig, steps: int) -> dict[str, Any]:
@@ -274,7 +302,8 @@ def train(cfg: LocomotionTrainConfig, out_dir: str, progress: bool = True,
         last.update(rec)
 
     def save_fn(steps: int, make_policy, params) -> None:  # noqa: ANN001
-        p = policy_lib.from_brax(params[0], params[1], cfg.ppo.activation)
+        p = policy_lib.from_brax(params[0], params[1], cfg.ppo.activation,
+                                 symmetry=cfg.ppo.policy_symmetry)
         policy_lib.save_policy(paths["policy"], p, policy_meta(cfg, steps + offset[0]))
         save_train_state(paths["train_state"], params, steps + offset[0])
 
