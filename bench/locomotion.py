@@ -158,11 +158,16 @@ def policy_flops(params: P.PolicyParams) -> dict[str, int]:
 
     flops: normalisation (sub + div per input) + each dense layer (2 in out + out for the bias);
     transcendentals: the hidden activations (swish / tanh / elu: one exp or tanh each) and the
-    output tanh on the 12 locs.
+    output tanh on the 12 locs. A sagittal-symmetric policy runs the MLP twice (the observation
+    and its reflection) and averages the two logit vectors (one add + one scale per logit).
     """
     n = int(params.obs_mean.shape[0])
     dense = sum(2 * int(w.shape[0]) * int(w.shape[1]) + int(w.shape[1]) for w in params.kernels)
     hidden = sum(int(w.shape[1]) for w in params.kernels[:-1])
+    if params.symmetry == "sagittal":
+        logits = int(params.kernels[-1].shape[1])
+        return {"flops": 2 * (2 * n + dense) + 2 * logits,
+                "transcendentals": 2 * hidden + P.ACTION_SIZE}
     return {"flops": 2 * n + dense, "transcendentals": hidden + P.ACTION_SIZE}
 
 
@@ -748,6 +753,7 @@ def main(argv: list[str] | None = None) -> None:
         "source": source,
         "layer_sizes": [int(w.shape[1]) for w in params.kernels],
         "activation": params.activation,
+        "symmetry": params.symmetry,
         "env_steps": meta.get("env_steps"),
     }
     common = {

@@ -14,6 +14,7 @@ in ``log.jsonl`` with ``stage`` and ``steps_total`` fields), writes ``training_s
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import shutil
@@ -37,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"policy env_steps {meta.get('env_steps')} != last stage end_steps "
                          f"{stages[-1]['end_steps']}")
     cfg = preset("paper")
+    symmetry = meta.get("symmetry", "none")  # the network the final run trained, kept
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, policy_symmetry=symmetry))
     meta = {**meta, "config": to_dict(cfg), "training_stages": stages}
     os.makedirs(a.dest, exist_ok=True)
     P.save_policy(os.path.join(a.dest, "policy.npz"), params, meta)

@@ -103,7 +103,7 @@ def test_tables_are_involutions_and_match_the_layouts():
     logits = jnp.arange(1.0, 25.0)
     r = S.reflect_logits(logits)
     np.testing.assert_array_equal(r[12:], logits[12:][S.JOINT_PERM])  # scales: no sign
-    assert float(r[12]) > 0  # FL's scale is FR's, positive
+    np.testing.assert_array_equal(r[:3], [-4.0, 5.0, 6.0])  # locs: as actions
 
 
 def test_home_control_is_symmetric():
@@ -204,16 +204,18 @@ def test_sagittal_policy_is_equivariant_and_the_plain_one_is_not():
 def test_brax_sagittal_network_equals_the_pure_jax_policy(tmp_path):
     from brax.training.acme import running_statistics, specs
     from brax.training.agents.ppo import networks as ppo_networks
-    from flax import linen
 
     from vln_jax.locomotion import train as T
+    from vln_jax.locomotion.config import preset
 
     sizes = {"state": (E.OBS_SIZE,), "privileged_state": (E.PRIVILEGED_SIZE,)}
-    nets = T.sagittal_policy(ppo_networks.make_ppo_networks(
-        sizes, 12, preprocess_observations_fn=running_statistics.normalize,
-        policy_hidden_layer_sizes=(32, 16), value_hidden_layer_sizes=(8,),
-        activation=linen.swish, policy_obs_key="state", value_obs_key="privileged_state",
-    ))
+    cfg = preset("smoke")
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(
+        cfg.ppo, policy_symmetry="sagittal", policy_hidden_layer_sizes=(32, 16)))
+    norm_fn = running_statistics.normalize
+    nets = T.network_factory(cfg)(sizes, 12, preprocess_observations_fn=norm_fn)
+    plain_cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, policy_symmetry="none"))
+    plain = T.network_factory(plain_cfg)(sizes, 12, preprocess_observations_fn=norm_fn)
     kp, kv, kd = jax.random.split(jax.random.PRNGKey(2), 3)
     pol, val = nets.policy_network.init(kp), nets.value_network.init(kv)
     spec = {k: specs.Array(v, jnp.dtype("float32")) for k, v in sizes.items()}
@@ -224,9 +226,20 @@ def test_brax_sagittal_network_equals_the_pure_jax_policy(tmp_path):
     )
     rng = np.random.default_rng(4)
     obs = {k: jnp.asarray(rng.normal(0.5, 2.0, (32, v[0])), jnp.float32) for k, v in sizes.items()}
+    # the wrapped network's full logits (loc and scale, which drive sampling and log-probs) are
+    # equivariant, also with PPO's [T, B] leading dims; the plain factory's are not
+    tb = {k: v.reshape(4, 8, -1) for k, v in obs.items()}
+    tb_r = dict(tb, state=S.reflect(tb["state"], P.OBS_PERM, P.OBS_SIGN))
+    logits = nets.policy_network.apply(norm, pol, tb)  # [4, 8, 24]
+    assert logits.shape == (4, 8, 24)
+    np.testing.assert_allclose(nets.policy_network.apply(norm, pol, tb_r), S.reflect_logits(logits),
+                               atol=1e-5)
+    plain_logits = plain.policy_network.apply(norm, pol, tb)
+    gap = plain.policy_network.apply(norm, pol, tb_r) - S.reflect_logits(plain_logits)
+    assert float(jnp.abs(gap).max()) > 0.05
     ref, _ = ppo_networks.make_inference_fn(nets)((norm, pol, val), deterministic=True)(
         obs, jax.random.PRNGKey(0))
-    params = P.from_brax(norm, pol, "swish", symmetry="sagittal")
+    params = P.from_brax(norm, pol, cfg.ppo.activation, symmetry="sagittal")
     ours = jax.vmap(P.policy, in_axes=(None, 0))(params, obs["state"])
     np.testing.assert_allclose(ours, ref, atol=1e-6, err_msg="sagittal policy vs brax")
     # the file keeps the symmetry; a file claiming an unknown one is refused by name

@@ -210,6 +210,9 @@ class LocomotionConfig:
         return self.physics.timestep * self.physics.substeps
 
 
+POLICY_SYMMETRIES = ("none", "sagittal")  # ppo.policy_symmetry (locomotion/symmetry.py)
+
+
 @dataclass(frozen=True)
 class PPOConfig:
     """brax PPO hyper-parameters (``brax.training.agents.ppo.train.train``)."""
@@ -274,9 +277,10 @@ class PPOConfig:
             raise ConfigError(
                 f"ppo.activation={self.activation!r}: must be one of {list(ACTIVATIONS)}"
             )
-        if self.policy_symmetry not in ("none", "sagittal"):
+        if self.policy_symmetry not in POLICY_SYMMETRIES:
             raise ConfigError(
-                f"ppo.policy_symmetry={self.policy_symmetry!r}: must be one of ['none', 'sagittal']"
+                f"ppo.policy_symmetry={self.policy_symmetry!r}: must be one of "
+                f"{list(POLICY_SYMMETRIES)}"
             )
         _check_int(self, "seed", 0)
 

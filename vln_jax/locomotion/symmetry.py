@@ -33,7 +33,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-SYMMETRIES = ("none", "sagittal")
+from vln_jax.locomotion.config import POLICY_SYMMETRIES
+
+SYMMETRIES = POLICY_SYMMETRIES  # "none" or "sagittal"
 
 # per leg (hip, thigh, calf): legs in robot.LEGS order (FL, FR, RL, RR) swap FL <-> FR, RL <-> RR
 _LEG_SWAP = (1, 0, 3, 2)

@@ -16,6 +16,7 @@ import functools
 import json
 import os
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -58,10 +59,10 @@ def sagittal_policy(nets, obs_key: str = "state"):  # noqa: ANN001, ANN201
 
     def apply(processor_params, policy_params, obs):  # noqa: ANN001, ANN202
         def logits(state):  # noqa: ANN001, ANN202
-            o = dict(obs, **{obs_key: state}) if isinstance(obs, dict) else state
+            o = {**obs, obs_key: state} if isinstance(obs, Mapping) else state
             return inner.apply(processor_params, policy_params, o)
 
-        state = obs[obs_key] if isinstance(obs, dict) else obs
+        state = obs[obs_key] if isinstance(obs, Mapping) else obs
         return symmetry.symmetrize(logits, state, policy_lib.OBS_PERM, policy_lib.OBS_SIGN)
 
     sym_net = brax_networks.FeedForwardNetwork(init=inner.init, apply=apply)
