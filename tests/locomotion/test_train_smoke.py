@@ -36,6 +36,12 @@ def test_smoke_training_writes_artefacts(tmp_path):
     assert compiled.count("jit(reset)") <= 1, compiled
     for name in ("policy.npz", "policy.config.json", "log.jsonl", "reward.png"):
         assert os.path.getsize(os.path.join(out, name)) > 0, name
+    # every eval's policy is kept as a snapshot named by its env steps
+    from vln_jax.locomotion.train import snapshot_path
+
+    snaps = sorted(os.listdir(os.path.join(out, "snapshots")))
+    assert len(snaps) >= 1 and snaps[-1] == os.path.basename(snapshot_path(out, P.load_policy(
+        os.path.join(out, "policy.npz"))[1]["env_steps"]))
     rows = [json.loads(line) for line in open(os.path.join(out, "log.jsonl"))]
     assert len(rows) == 2 and rows[-1]["steps"] >= 320
     for r in rows:

@@ -8,6 +8,8 @@ Writes into ``out_dir``:
   log.jsonl           one line per eval: steps, reward, every reward term, wall time
   reward.png          the eval reward curve
   tb/                 TensorBoard events (if tensorboardX is installed)
+  snapshots/policy_<env steps>.npz   the policy of every eval, to pick one afterwards
+                      (``python -m bench.turn_probe DIR/snapshots/*.npz``)
 """
 
 from __future__ import annotations
@@ -67,6 +69,11 @@ def sagittal_policy(nets, obs_key: str = "state"):  # noqa: ANN001, ANN201
 
     sym_net = brax_networks.FeedForwardNetwork(init=inner.init, apply=apply)
     return dataclasses.replace(nets, policy_network=sym_net)
+
+
+def snapshot_path(out_dir: str, env_steps: int) -> str:
+    """``out_dir/snapshots/policy_<env steps, 12 digits>.npz`` (sorts by steps)."""
+    return os.path.join(out_dir, "snapshots", f"policy_{int(env_steps):012d}.npz")
 
 
 def policy_meta(cfg: LocomotionTrainConfig, steps: int) -> dict[str, Any]:
@@ -305,7 +312,11 @@ def train(cfg: LocomotionTrainConfig, out_dir: str, progress: bool = True,
     def save_fn(steps: int, make_policy, params) -> None:  # noqa: ANN001
         p = policy_lib.from_brax(params[0], params[1], cfg.ppo.activation,
                                  symmetry=cfg.ppo.policy_symmetry)
-        policy_lib.save_policy(paths["policy"], p, policy_meta(cfg, steps + offset[0]))
+        meta = policy_meta(cfg, steps + offset[0])
+        policy_lib.save_policy(paths["policy"], p, meta)
+        # every eval's policy kept (~0.8 MB each at the paper sizes), to pick one afterwards
+        # (python -m bench.turn_probe DIR/snapshots/*.npz)
+        policy_lib.save_policy(snapshot_path(out_dir, steps + offset[0]), p, meta)
         save_train_state(paths["train_state"], params, steps + offset[0])
 
     p = cfg.ppo
