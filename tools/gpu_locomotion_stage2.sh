@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Issue 3's second stage from the committed stage-1 state (session 27), then the pick of the best
+# eval snapshot and its quality rows, in one call (GPU machine, after `source tools/gpu_env.sh`):
+#   bash tools/gpu_locomotion_stage2.sh OUT
+# env (defaults in brackets): STATE [bench/results/raw/session27/locomotion_scratch/stage1/
+# train_state.npz], STEPS [25000000], EVALS [5], TRAIN_S [330] (timeout of the training),
+# SYMMETRY [sagittal], NAV_WEIGHTS [1,2,2], TRAIN_ARGS [] (more train_locomotion flags),
+# PROBE_ENVS [64], PROBE_S [6], Q_ENVS [1024], Q_SECONDS [20], Q_HOUSES [8], Q_S [200] (timeout
+# of the quality rows), CONDITIONS [flat,randomized,furnished], RUN [/tmp/stage2].
+# Writes under OUT: train.log (with /usr/bin/time's wall clock), log.jsonl, reward.png,
+# policy.config.json, train_state.npz, snapshots/, probe.log / probe.json, best_policy.npz,
+# quality.log and the quality JSON.
+set -u
+OUT=${1:?usage: gpu_locomotion_stage2.sh OUT}
+STATE=${STATE:-bench/results/raw/session27/locomotion_scratch/stage1/train_state.npz}
+RUN=${RUN:-/tmp/stage2}
+mkdir -p "$OUT"
+[ -f "$STATE" ] || { echo "no train state at $STATE"; exit 2; }
+TIME=""
+command -v /usr/bin/time >/dev/null && TIME="/usr/bin/time -v"
+# shellcheck disable=SC2086
+$TIME timeout "${TRAIN_S:-330}" python -m experiments.train_locomotion --out "$RUN" --preset paper \
+  --no-progress --resume-from "$STATE" --ppo.num_timesteps "${STEPS:-25000000}" \
+  --ppo.num_evals "${EVALS:-5}" --ppo.policy_symmetry "${SYMMETRY:-sagittal}" \
+  --env.command.nav_weights "${NAV_WEIGHTS:-1,2,2}" ${TRAIN_ARGS:-} > "$OUT/train.log" 2>&1
+echo "train rc $?"
+grep -E "^(policy|last eval):|Elapsed" "$OUT/train.log" | cut -c1-300
+for f in log.jsonl reward.png policy.config.json train_state.npz; do
+  [ -f "$RUN/$f" ] && cp "$RUN/$f" "$OUT/"
+done
+[ -d "$RUN/snapshots" ] || { echo "no snapshots in $RUN"; exit 3; }
+cp -r "$RUN/snapshots" "$OUT/"
+python -m bench.turn_probe "$RUN"/snapshots/*.npz --seconds "${PROBE_S:-6}" --envs "${PROBE_ENVS:-64}" \
+  --json "$OUT/probe.json" > "$OUT/probe.log" 2>&1
+echo "probe rc $?"
+BEST=$(grep '^best: ' "$OUT/probe.log" | cut -d' ' -f2)
+[ -n "$BEST" ] || BEST=$(ls "$RUN"/snapshots/*.npz | tail -1)  # one snapshot: no 'best' line
+echo "best: $BEST"
+grep -E "worst tracking|npz:" "$OUT/probe.log"
+cp "$BEST" "$OUT/best_policy.npz"
+timeout "${Q_S:-200}" python -m experiments.benchmark locomotion --part quality --policy "$BEST" \
+  --envs "${Q_ENVS:-1024}" --seconds "${Q_SECONDS:-20}" --houses "${Q_HOUSES:-8}" \
+  --conditions "${CONDITIONS:-flat,randomized,furnished}" --out "$OUT" > "$OUT/quality.log" 2>&1
+echo "quality rc $?"
+grep -A30 "== locomotion quality" "$OUT/quality.log" | cut -c1-140
