@@ -3,9 +3,9 @@
 # eval snapshot and its quality rows, in one call (GPU machine, after `source tools/gpu_env.sh`):
 #   bash tools/gpu_locomotion_stage2.sh OUT
 # env (defaults in brackets): STATE [bench/results/raw/session27/locomotion_scratch/stage1/
-# train_state.npz], STEPS [25000000], EVALS [5], TRAIN_S [330] (timeout of the training),
+# train_state.npz], STEPS [25000000], EVALS [5], TRAIN_S [290] (timeout of the training),
 # SYMMETRY [sagittal], NAV_WEIGHTS [1,2,2], TRAIN_ARGS [] (more train_locomotion flags),
-# PROBE_ENVS [64], PROBE_S [6], Q_ENVS [1024], Q_SECONDS [20], Q_HOUSES [8], Q_S [200] (timeout
+# PROBE_ENVS [64], PROBE_S [6], Q_ENVS [1024], Q_SECONDS [20], Q_HOUSES [8], Q_S [190] (timeout
 # of the quality rows), CONDITIONS [flat,randomized,furnished], RUN [/tmp/stage2].
 # Writes under OUT: train.log (with /usr/bin/time's wall clock), log.jsonl, reward.png,
 # policy.config.json, train_state.npz, snapshots/, probe.log / probe.json, best_policy.npz,
@@ -19,7 +19,7 @@ mkdir -p "$OUT"
 TIME=""
 command -v /usr/bin/time >/dev/null && TIME="/usr/bin/time -v"
 # shellcheck disable=SC2086
-$TIME timeout "${TRAIN_S:-330}" python -m experiments.train_locomotion --out "$RUN" --preset paper \
+$TIME timeout "${TRAIN_S:-290}" python -m experiments.train_locomotion --out "$RUN" --preset paper \
   --no-progress --resume-from "$STATE" --ppo.num_timesteps "${STEPS:-25000000}" \
   --ppo.num_evals "${EVALS:-5}" --ppo.policy_symmetry "${SYMMETRY:-sagittal}" \
   --env.command.nav_weights "${NAV_WEIGHTS:-1,2,2}" ${TRAIN_ARGS:-} > "$OUT/train.log" 2>&1
@@ -38,7 +38,7 @@ BEST=$(grep '^best: ' "$OUT/probe.log" | cut -d' ' -f2)
 echo "best: $BEST"
 grep -E "worst tracking|npz:" "$OUT/probe.log"
 cp "$BEST" "$OUT/best_policy.npz"
-timeout "${Q_S:-200}" python -m experiments.benchmark locomotion --part quality --policy "$BEST" \
+timeout "${Q_S:-190}" python -m experiments.benchmark locomotion --part quality --policy "$BEST" \
   --envs "${Q_ENVS:-1024}" --seconds "${Q_SECONDS:-20}" --houses "${Q_HOUSES:-8}" \
   --conditions "${CONDITIONS:-flat,randomized,furnished}" --out "$OUT" > "$OUT/quality.log" 2>&1
 echo "quality rc $?"
