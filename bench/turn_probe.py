@@ -58,16 +58,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None, help="write every policy's numbers here")
     a = ap.parse_args(argv)
     results = {}
-    rollout = None
+    rollout = None  # (env config, jitted reset, jitted rollout): rebuilt only if a file's differs
+    modes = jnp.repeat(jnp.arange(4, dtype=jnp.int32), a.envs)  # [4 * envs]
     for path in a.policy:
         params, meta = P.load_policy(path, obs_size=E.OBS_SIZE)
         cfg = L.eval_config(L.env_config_from_meta(meta), "flat", 0)
         if rollout is None or cfg != rollout[0]:
             env = L.flat_env(cfg)
-            rollout = (cfg, env, L.make_reset(env), L.make_rollout(env))
-        _, env, reset, run = rollout
+            rollout = (cfg, L.make_reset(env), L.make_rollout(env))
+        _, reset, run = rollout
         table = L.command_table(cfg)  # [4, 3]
-        modes = jnp.repeat(jnp.arange(4, dtype=jnp.int32), a.envs)  # [4 * envs]
         carry, batch = reset(jax.random.PRNGKey(0), modes)
         steps = int(round(a.seconds / cfg.ctrl_dt))
         end = run(params, carry, batch, n_steps=steps)

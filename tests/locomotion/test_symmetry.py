@@ -6,6 +6,7 @@ observation, and C MuJoCo stepping a reflected state under reflected controls mu
 reflection of the original run. Then the symmetric policy is equivariant (pure JAX), and equals
 brax's inference function on the same params when built by train.sagittal_policy."""
 
+import copy
 import dataclasses
 
 import jax
@@ -67,7 +68,7 @@ def _trunk_tensor(m: mujoco.MjModel) -> np.ndarray:
 def symmetric_trunk(m: mujoco.MjModel) -> mujoco.MjModel:
     """A copy of ``m`` whose trunk inertia is replaced by its mirror-symmetric part (I + S I S) / 2
     (every other body of the Go2 MJCF is already the exact mirror of its partner)."""
-    m = mujoco.MjModel.from_xml_string(physics.world_xml(PhysicsConfig()))
+    m = copy.copy(m)  # an independent MjModel (its arrays are copied)
     tensor = _trunk_tensor(m)
     vals, vecs = np.linalg.eigh(0.5 * (tensor + _S @ tensor @ _S))
     if np.linalg.det(vecs) < 0:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import shutil
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -312,11 +313,12 @@ def train(cfg: LocomotionTrainConfig, out_dir: str, progress: bool = True,
     def save_fn(steps: int, make_policy, params) -> None:  # noqa: ANN001
         p = policy_lib.from_brax(params[0], params[1], cfg.ppo.activation,
                                  symmetry=cfg.ppo.policy_symmetry)
-        meta = policy_meta(cfg, steps + offset[0])
-        policy_lib.save_policy(paths["policy"], p, meta)
+        policy_lib.save_policy(paths["policy"], p, policy_meta(cfg, steps + offset[0]))
         # every eval's policy kept (~0.8 MB each at the paper sizes), to pick one afterwards
         # (python -m bench.turn_probe DIR/snapshots/*.npz)
-        policy_lib.save_policy(snapshot_path(out_dir, steps + offset[0]), p, meta)
+        snap = snapshot_path(out_dir, steps + offset[0])
+        os.makedirs(os.path.dirname(snap), exist_ok=True)
+        shutil.copyfile(paths["policy"], snap)
         save_train_state(paths["train_state"], params, steps + offset[0])
 
     p = cfg.ppo
