@@ -1,12 +1,16 @@
 #!/usr/bin/env bash
-# Issue 3's second stage from the committed stage-1 state (session 27), then the pick of the best
-# eval snapshot and its quality rows, in one call (GPU machine, after `source tools/gpu_env.sh`):
+# Issue 3's locomotion run on the GPU machine (after `source tools/gpu_env.sh`): train (a second
+# stage from a saved train state, or from scratch), pick the best eval snapshot by
+# bench.turn_probe, then that snapshot's quality rows:
 #   bash tools/gpu_locomotion_stage2.sh OUT
 # env (defaults in brackets): STATE [bench/results/raw/session27/locomotion_scratch/stage1/
-# train_state.npz], STEPS [25000000], EVALS [5], TRAIN_S [290] (timeout of the training),
-# SYMMETRY [sagittal], NAV_WEIGHTS [1,2,2], TRAIN_ARGS [] (more train_locomotion flags),
-# PROBE_ENVS [64], PROBE_S [6], Q_ENVS [1024], Q_SECONDS [20], Q_HOUSES [8], Q_S [190] (timeout
-# of the quality rows), CONDITIONS [flat,randomized,furnished], RUN [/tmp/stage2].
+# train_state.npz; "none": from scratch], STEPS [25000000], EVALS [5], TRAIN_S [290] (timeout of
+# the training), SYMMETRY [sagittal], NAV_WEIGHTS [1,2,2], TRAIN_ARGS [] (more train_locomotion
+# flags), PROBE_ENVS [64], PROBE_S [6], Q_ENVS [1024], Q_SECONDS [20], Q_HOUSES [8], Q_S [190]
+# (timeout of the quality rows), CONDITIONS [flat,randomized,furnished], RUN [/tmp/stage2],
+# PHASE [all]: "train" stops after the training, "pick" runs only the probe and the quality rows
+# of an earlier "train" call's RUN (the GPU machine keeps /tmp while warm), so a from-scratch run
+# whose training and quality rows do not fit one 600 s call takes two calls sent back to back.
 # Writes under OUT: train.log (with /usr/bin/time's wall clock), log.jsonl, reward.png,
 # policy.config.json, train_state.npz, snapshots/, probe.log / probe.json, best_policy.npz,
 # quality.log and the quality JSON.
@@ -14,20 +18,29 @@ set -u
 OUT=${1:?usage: gpu_locomotion_stage2.sh OUT}
 STATE=${STATE:-bench/results/raw/session27/locomotion_scratch/stage1/train_state.npz}
 RUN=${RUN:-/tmp/stage2}
+PHASE=${PHASE:-all}
+case "$PHASE" in all|train|pick) ;; *) echo "PHASE=$PHASE: must be all, train or pick"; exit 2;; esac
 mkdir -p "$OUT"
-[ -f "$STATE" ] || { echo "no train state at $STATE"; exit 2; }
-TIME=""
-command -v /usr/bin/time >/dev/null && TIME="/usr/bin/time -v"
-# shellcheck disable=SC2086
-$TIME timeout "${TRAIN_S:-290}" python -m experiments.train_locomotion --out "$RUN" --preset paper \
-  --no-progress --resume-from "$STATE" --ppo.num_timesteps "${STEPS:-25000000}" \
-  --ppo.num_evals "${EVALS:-5}" --ppo.policy_symmetry "${SYMMETRY:-sagittal}" \
-  --env.command.nav_weights "${NAV_WEIGHTS:-1,2,2}" ${TRAIN_ARGS:-} > "$OUT/train.log" 2>&1
-echo "train rc $?"
-grep -E "^(policy|last eval):|Elapsed" "$OUT/train.log" | cut -c1-300
-for f in log.jsonl reward.png policy.config.json train_state.npz; do
-  [ -f "$RUN/$f" ] && cp "$RUN/$f" "$OUT/"
-done
+if [ "$PHASE" != pick ]; then
+  RESUME=()
+  if [ "$STATE" != none ]; then
+    [ -f "$STATE" ] || { echo "no train state at $STATE (STATE=none trains from scratch)"; exit 2; }
+    RESUME=(--resume-from "$STATE")
+  fi
+  TIME=""
+  command -v /usr/bin/time >/dev/null && TIME="/usr/bin/time -v"
+  # shellcheck disable=SC2086
+  $TIME timeout "${TRAIN_S:-290}" python -m experiments.train_locomotion --out "$RUN" --preset paper \
+    --no-progress "${RESUME[@]}" --ppo.num_timesteps "${STEPS:-25000000}" \
+    --ppo.num_evals "${EVALS:-5}" --ppo.policy_symmetry "${SYMMETRY:-sagittal}" \
+    --env.command.nav_weights "${NAV_WEIGHTS:-1,2,2}" ${TRAIN_ARGS:-} > "$OUT/train.log" 2>&1
+  echo "train rc $?"
+  grep -E "^(policy|last eval):|Elapsed" "$OUT/train.log" | cut -c1-300
+  for f in log.jsonl reward.png policy.config.json train_state.npz; do
+    [ -f "$RUN/$f" ] && cp "$RUN/$f" "$OUT/"
+  done
+  [ "$PHASE" = train ] && exit 0
+fi
 [ -d "$RUN/snapshots" ] || { echo "no snapshots in $RUN"; exit 3; }
 cp -r "$RUN/snapshots" "$OUT/"
 python -m bench.turn_probe "$RUN"/snapshots/*.npz --seconds "${PROBE_S:-6}" --envs "${PROBE_ENVS:-64}" \
