@@ -6,7 +6,7 @@
         [--batch-size 16] [--t-buckets 1] [--lr LR] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
         [--dagger-train-steps 8] [--gen-batch 1024] [--eval-batch 256] [--train-houses 64]
         [--eval-houses 16] [--bank-episodes 256] [--policy auto|standing|PATH]
-        [--matmul-precision highest|tensorfloat32|default] [--dry-run]
+        [--matmul-precision highest|tensorfloat32|default] [--allow-collapsed] [--dry-run]
         [-- generate_dataset config overrides, e.g. task.max_distance=2.5]
 
 For every task (R2R-style episodes scored on unseen houses; long-horizon tasks) it generates a
@@ -28,6 +28,9 @@ Every step is one runner process (``python -m experiments.<runner>``) with its l
 skipped when the command is run again, so a killed run resumes at the step it was in
 (generation, teacher-forced training and DAgger resume inside the step; a DAgger step first
 tried with other flags starts again from nothing).
+A teacher-forced run whose validation predictions collapsed onto one action (>= 98% of steps,
+e.g. the small preset at lr 1e-5 predicting ``forward`` only) stops the table with an error naming
+its accuracy and the majority-class floor, unless ``--allow-collapsed``.
 A ``dagger`` row needs the ``baseline`` row's checkpoint (it is trained first even when only
 ``dagger`` is asked for). Writes ``DIR/table.md`` and ``DIR/table.json`` (``--table-only``
 rebuilds them from the reports already there; several DIRs from separate runs merge with
@@ -118,6 +121,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--matmul-precision", default=None, choices=MATMUL_PRECISIONS,
                     help="the navigator's matmul / conv precision in training, DAgger and evaluation "
                          "(default: the runners' float32 'highest'); the physics keep float32")
+    ap.add_argument("--allow-collapsed", action="store_true",
+                    help="go on when a teacher-forced run's validation predictions collapsed onto one action "
+                         "(default: stop there with an error)")
     ap.add_argument("--dry-run", action="store_true", help="print the steps, run nothing")
     ap.add_argument("--table-only", action="store_true", help="rebuild the table from the reports in OUT")
     ap.add_argument("--merge", nargs="*", default=[], help="other ablation OUT folders to merge into the table")
@@ -228,6 +234,22 @@ def run_step(step: Step, out: str, log=print) -> dict:  # noqa: ANN001
     return done
 
 
+def refuse_collapsed(step: Step) -> None:
+    """RuntimeError when a teacher-forced step's validation predictions collapsed onto one action:
+    every row built on it would only measure that action, so the table stops here (the step
+    stays done; rerun with other --lr / --iterations in another --out, or --allow-collapsed)."""
+    from vln_jax.train.val_report import read_summary  # numpy only
+
+    path = os.path.join(step.keep, "confusion.json")
+    s = read_summary(path)
+    if s is not None and s["collapsed"]:
+        raise RuntimeError(
+            f"step {step.name}: the teacher-forced navigator collapsed onto '{s['dominant_prediction']}' "
+            f"(validation accuracy {s['accuracy']:.3f}, majority-class floor {s['majority_accuracy']:.3f}; "
+            f"{path}); the rows built on it would measure that action alone. Use a larger --lr or more "
+            f"--iterations (in another --out), or --allow-collapsed to go on anyway")
+
+
 def _write_json(path: str, obj: dict) -> None:
     from vln_jax.data.shards import write_json  # atomic (temp file + rename); no jax import
 
@@ -260,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             for s in steps:
                 run_step(s, args.out)
+                if s.name.endswith(".train") and not args.allow_collapsed:
+                    refuse_collapsed(s)
         except RuntimeError as e:
             print(f"error: {e}", file=sys.stderr)
             T.write_table([args.out, *args.merge], args.out)

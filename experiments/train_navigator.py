@@ -128,7 +128,10 @@ def main(argv: list[str] | None = None) -> int:
         print(e)
         return e.exit_code
     v = out["val"]
-    print(f"val loss {v['loss']:.4f} accuracy {v['accuracy']:.3f} -> {args.out}")
+    s = v["summary"]
+    flag = f"; COLLAPSED onto {s['dominant_prediction']}" if s["collapsed"] else ""
+    print(f"val loss {v['loss']:.4f} accuracy {v['accuracy']:.3f} (majority floor {s['majority_accuracy']:.3f}"
+          f"{flag}) -> {args.out}")
     return 0
 
 

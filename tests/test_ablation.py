@@ -167,3 +167,44 @@ def test_table_from_reports(tmp_path):
     fake_report(b, "r2r", "dagger", dict(r2r, success=0.45), hash_="f" * 64)
     T.write_table([b], str(tmp_path / "t2"))
     assert "not comparable" in open(str(tmp_path / "t2" / "table.md")).read()
+
+
+def write_confusion(run_dir, conf, with_summary=False):
+    os.makedirs(run_dir, exist_ok=True)
+    doc = {"actions": ["forward", "left", "right"], "confusion_true_by_pred": conf}
+    if with_summary:
+        from vln_jax.train.val_report import summarise_confusion
+
+        doc["summary"] = summarise_confusion(conf, doc["actions"])
+    with open(os.path.join(run_dir, "confusion.json"), "w") as f:
+        json.dump(doc, f)
+
+
+def test_table_shows_teacher_forced_accuracy_and_flags_collapse(tmp_path):
+    a = str(tmp_path / "a")
+    r2r = {"success": 0.017, "oracle_success": 0.1, "ne": 6.4, "spl": 0.01, "progress": 0.1, "fell": 0.0}
+    fake_report(a, "r2r", "baseline", r2r)
+    fake_report(a, "r2r", "dagger", r2r)  # reads the baseline's teacher-forced run
+    fake_report(a, "r2r", "topological", dict(r2r, success=0.3))
+    write_confusion(os.path.join(a, "runs", "r2r.baseline.tf"), [[475, 0, 0], [260, 0, 0], [265, 0, 0]])
+    write_confusion(os.path.join(a, "runs", "r2r.topological.tf"), [[40, 5, 5], [5, 20, 5], [5, 5, 10]], True)
+    doc = T.write_table([a], str(tmp_path / "t"))
+    rows = {r["row"]: r for r in doc["rows"]}
+    assert rows["baseline"]["teacher_forced"]["collapsed"] and rows["dagger"]["teacher_forced"]["collapsed"]
+    assert rows["topological"]["teacher_forced"] == {"val_accuracy": 0.7, "majority_accuracy": 0.5,
+                                                     "collapsed": False, "dominant_prediction": "forward"}
+    md = open(str(tmp_path / "t" / "table.md")).read()
+    assert "| 0.475 (collapsed) | 0.475 |" in md and "| 0.700 | 0.500 |" in md
+    assert "collapsed onto one action** " in md and "of baseline, dagger collapsed" in md
+
+
+def test_a_collapsed_teacher_forced_step_stops_the_table(tmp_path):
+    run_dir = str(tmp_path / "tf")
+    step = A.Step("r2r.baseline.train", ("platform",), keep=run_dir)
+    A.refuse_collapsed(step)  # no confusion.json yet: nothing to judge
+    write_confusion(run_dir, [[40, 5, 5], [5, 20, 5], [5, 5, 10]])
+    A.refuse_collapsed(step)
+    write_confusion(run_dir, [[475, 0, 0], [260, 0, 0], [265, 0, 0]], with_summary=True)
+    with pytest.raises(RuntimeError, match=r"collapsed onto 'forward' \(validation accuracy 0.475, majority"):
+        A.refuse_collapsed(step)
+    assert A.parse(["--out", str(tmp_path), "--allow-collapsed"]).allow_collapsed

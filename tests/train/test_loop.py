@@ -85,6 +85,9 @@ def test_resume_matches_uninterrupted(dataset, tmp_path):
     conf = json.load(open(os.path.join(full_dir, "confusion.json")))
     assert np.asarray(conf["confusion_true_by_pred"]).shape == (3, 3)
     assert len(conf["per_action_accuracy"]) == 3
+    summ = conf["summary"]  # the majority-class floor beside the accuracy
+    assert summ["accuracy"] == conf["accuracy"] and 0 < summ["majority_accuracy"] <= 1
+    assert abs(sum(summ["predicted_share"].values()) - 1) < 1e-9
     with open(os.path.join(part_dir, "log.jsonl")) as f:
         logged = [json.loads(ln) for ln in f]
     np.testing.assert_allclose([r["loss"] for r in logged if r["kind"] == "train"], lf, atol=1e-6)

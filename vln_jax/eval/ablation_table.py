@@ -8,7 +8,10 @@ report of the same task and row replaces an earlier one), :func:`write_table` wr
 evaluation split, SR minus the baseline's, and the cost (teacher-forced training samples/s,
 the training and DAgger wall seconds, closed-loop episodes/s, peak device memory of the
 evaluation, the bytes of recurrent state + memory one episode carries); long-horizon tasks also
-get the breakdown by task length (2/3/4 subtasks) and camera mount.
+get the breakdown by task length (2/3/4 subtasks) and camera mount. Every row also shows its
+teacher-forced run's validation accuracy beside the majority-class floor
+(``runs/<task>.<row>.tf/confusion.json``), and the table warns when that run collapsed onto one
+action, so a row that learned nothing cannot pass for a result.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from vln_jax.eval.report import markdown_table
+from vln_jax.train.val_report import read_summary
 
 ROW_ORDER = ("baseline", "dagger", "short_long", "topological", "combined")
 ROW_LABEL = {
@@ -49,6 +53,16 @@ def train_samples_per_s(log_path: str, skip: int = 2) -> float | None:
     sps = [r["samples_per_s"] for r in map(json.loads, open(log_path)) if r.get("kind") == "train"]
     sps = sps[skip:] or sps
     return float(np.median(sps)) if sps else None
+
+
+def teacher_forced_val(confusion_path: str) -> dict[str, Any] | None:
+    """Validation accuracy of the row's teacher-forced run against its majority-class floor
+    (``summarise_confusion`` of its ``confusion.json``; None when the file is not there)."""
+    s = read_summary(confusion_path)
+    if s is None:
+        return None
+    return {"val_accuracy": s["accuracy"], "majority_accuracy": s["majority_accuracy"],
+            "collapsed": s["collapsed"], "dominant_prediction": s["dominant_prediction"]}
 
 
 def collect(folders: list[str]) -> dict[tuple[str, str], dict[str, Any]]:
@@ -81,6 +95,8 @@ def collect(folders: list[str]) -> dict[tuple[str, str], dict[str, Any]]:
                 "episodes": res["episodes"], "long_horizon": res["long_horizon"],
                 "dataset_hash": res["dataset_hash"], "device": t.get("device"), "summary": res["summary"],
                 "bank": res.get("bank"),
+                "teacher_forced": teacher_forced_val(
+                    os.path.join(d, "runs", f"{task}.{tf_row}.tf", "confusion.json")),
                 "cost": {"train_samples_per_s": train_samples_per_s(
                             os.path.join(d, "runs", f"{task}.{tf_row}.tf", "log.jsonl")),
                          "train_s": secs["train"], "dagger_s": secs["dagger"],
@@ -113,14 +129,24 @@ def task_tables(entries: dict[tuple[str, str], dict[str, Any]], task: str) -> li
     if len(hashes) > 1:
         lines += [f"**Warning: the rows were evaluated on {len(hashes)} different datasets** "
                   f"(dataset_hash {sorted(h[:12] for h in hashes)}); they are not comparable.", ""]
-    header = ["variant", "episodes", *[c for c, _ in metrics], "SR - baseline (pts)", *[c for c, _ in COST]]
-    body = []
+    header = ["variant", "episodes", *[c for c, _ in metrics], "SR - baseline (pts)",
+              "TF val acc", "majority floor", *[c for c, _ in COST]]
+    body, collapsed = [], []
     for e in rows:
         o = e["summary"]["overall"]
         d_sr = None if base_sr is None else 100.0 * (o[sr_key] - base_sr)
+        tf = e.get("teacher_forced") or {}
+        acc = tf.get("val_accuracy")
+        if tf.get("collapsed"):
+            collapsed.append(e["row"])
+            acc = f"{acc:.3f} (collapsed)"
         body.append([ROW_LABEL[e["row"]], e["episodes"], *[o.get(k) for _, k in metrics], d_sr,
-                     *[e["cost"][k] for _, k in COST]])
+                     acc, tf.get("majority_accuracy"), *[e["cost"][k] for _, k in COST]])
     lines += markdown_table(header, body, _fmt)
+    if collapsed:
+        lines += ["", f"**Warning: the teacher-forced run of {', '.join(collapsed)} collapsed onto one "
+                  f"action** (validation predictions >= 98% one action): those rows show what that "
+                  f"action alone scores, not a learned navigator.", ""]
     if lh:
         lines += ["", f"{task} by task length and camera mount:", ""]
         hb = ["variant", "group", "tasks", *[c for c, _ in LH_METRICS]]

@@ -84,6 +84,7 @@ from vln_jax.train import data as data_mod
 from vln_jax.train.config import OptimConfig
 from vln_jax.train.interrupt import StopOnSignal, TrainingStopped
 from vln_jax.train.losses import masked_cross_entropy
+from vln_jax.train.val_report import collapse_warning, summarise_confusion
 
 LOG_FILE = "log.jsonl"
 SPLITS = ("episode", "house")
@@ -677,10 +678,14 @@ def train(
     if val is None:
         with steps_precision():
             val = evaluate(params, va_arr, batch_size, cfg, mesh)
+    val["summary"] = summarise_confusion(val["confusion"], names)  # majority floor, collapse
+    warning = collapse_warning(val["summary"])
+    if warning and lead:
+        print(warning, flush=True)  # also with a progress bar: a collapsed run must not pass unseen
     if lead:
         with open(os.path.join(out_dir, "confusion.json"), "w") as f:
             json.dump({"actions": names, "confusion_true_by_pred": val["confusion"],
-                       "per_action_accuracy": val["per_action_accuracy"],
+                       "per_action_accuracy": val["per_action_accuracy"], "summary": val["summary"],
                        "accuracy": val["accuracy"], "loss": val["loss"], "iteration": iterations,
                        "action_counts": {k: v.tolist() for k, v in counts.items()}}, f, indent=2)
         _plot(os.path.join(out_dir, "loss.png"), recs)
