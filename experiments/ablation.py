@@ -105,7 +105,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--t-buckets", type=int, default=1,
                     help="teacher-forced training: length buckets (train_navigator --t-buckets)")
-    ap.add_argument("--lr", type=float, default=None, help="AdamW lr of every training step (default: OptimConfig's)")
+    ap.add_argument("--lr", type=float, default=None, help="AdamW lr of every training step (default: the preset's, "
+                    "vln_jax.train.config.PRESET_LR: small 3e-4, paper 1e-5; DAgger: its teacher-forced run's)")
     ap.add_argument("--dagger-schedule", default="dagger", choices=("dagger", "alternating", "two_stage"),
                     help="on-policy schedule of the dagger / combined rows (from the teacher-forced checkpoint)")
     ap.add_argument("--dagger-iterations", type=int, default=10)

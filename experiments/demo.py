@@ -190,6 +190,7 @@ def pipeline(args: argparse.Namespace, timings: dict) -> dict:
     from vln_jax.locomotion.policy import load_policy
     from vln_jax.model import navigator
     from vln_jax.train import loop
+    from vln_jax.train.config import OptimConfig, default_lr
 
     out = {}
     params, meta = load_policy(args.policy, obs_size=OBS_SIZE)
@@ -210,7 +211,7 @@ def pipeline(args: argparse.Namespace, timings: dict) -> dict:
     try:
         res = loop.train(navigator.preset("small"), os.path.join(args.out, "dataset"), run_dir,
                          iterations=args.iterations, batch_size=4, val_every=10, ckpt_every=10,
-                         seed=0)
+                         seed=0, optim_cfg=OptimConfig(lr=default_lr("small")))
     except TrainingStopped as e:  # SIGTERM: checkpointed; make demo again resumes there
         print(e)
         sys.exit(e.exit_code)

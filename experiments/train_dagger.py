@@ -63,7 +63,9 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     ap.add_argument("--init", default="", help="teacher-forced checkpoint folder to start from")
     ap.add_argument("--episodes", type=int, default=1000, help="the first N episodes form the training pool")
     ap.add_argument("--policy", default="auto", help="locomotion policy: auto | standing | PATH.npz")
-    ap.add_argument("--lr", type=float, default=None, help="AdamW lr (default: OptimConfig's)")
+    ap.add_argument("--lr", type=float, default=None,
+                    help="AdamW lr (default: with --init, the lr its teacher-forced run used; else the "
+                         "preset's, vln_jax.train.config.PRESET_LR)")
     ap.add_argument("--t-max", type=int, default=None, help="steps per stored expert episode (default: longest)")
     ap.add_argument("--render-batch", type=int, default=256, help="cameras per re-render call (stored data)")
     ap.add_argument("--supervised-device-gib", type=float, default=8.0,
@@ -111,10 +113,9 @@ def build(args: argparse.Namespace, dcfg, log=print):  # noqa: ANN001, ANN201
     from vln_jax.nav import env as nav
     from vln_jax.train import checkpoint, loop, shard_data
     from vln_jax.train import dagger as D
-    from vln_jax.train.config import OptimConfig
+    from vln_jax.train.config import OptimConfig, default_lr
     from vln_jax.world import physics
 
-    ocfg = OptimConfig() if args.lr is None else OptimConfig(lr=args.lr)
     ds = shard_data.load_native(args.data)
     for e in ds.errors:
         log(f"skipped shard: {e}")
@@ -129,10 +130,13 @@ def build(args: argparse.Namespace, dcfg, log=print):  # noqa: ANN001, ANN201
         params, _ = loop.load_navigator(args.init, ncfg, ds.vocab_path)
         # what --init held (a resumed run must continue from the same start, not just the same path)
         init_sha = checkpoint.verify(args.init)["files"][checkpoint.PARAMS_FILE]["sha256"]
+        lr = loop.checkpoint_lr(args.init) if args.lr is None else args.lr
     else:
+        lr = default_lr(args.preset) if args.lr is None else args.lr
         ncfg = dataclasses.replace(navigator.preset(args.preset), num_actions=ds.num_actions)
         norm = shard_data.depth_normalisation(eps)
         ncfg = dataclasses.replace(ncfg, vision=ncfg.vision.replace(depth_mean=norm["mean"], depth_std=norm["std"]))
+    ocfg = OptimConfig(lr=lr)
     if tok.vocab_size > ncfg.language.vocab_size:
         raise ValueError(f"{ds.vocab_path}: {tok.vocab_size} ids > navigator language.vocab_size="
                          f"{ncfg.language.vocab_size}")

@@ -2,7 +2,7 @@
 
     python -m experiments.train_navigator --data DIR --out runs/nav \
         [--preset small|paper] [--iterations 1000] [--batch-size 8] [--val-every 100] \
-        [--ckpt-every 100] [--seed 0] [--lr 1e-5] [--split episode|house] \
+        [--ckpt-every 100] [--seed 0] [--lr LR] [--split episode|house] \
         [--precision float32|bfloat16] [--t-max N] [--num-actions 3|4] [--render-batch 256] \
         [--frames auto|memory|rerender] [--frame-memory-gib 32] [--t-buckets 1] \
         [--matmul-precision highest|tensorfloat32|default] [--memory none|short_long|topological|combined] \
@@ -60,7 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val-every", type=int, default=100)
     ap.add_argument("--ckpt-every", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--lr", type=float, default=None, help="AdamW lr (default: OptimConfig's)")
+    ap.add_argument("--lr", type=float, default=None,
+                    help="AdamW lr (default per preset, vln_jax.train.config.PRESET_LR: paper 1e-5, the "
+                         "source's; small 3e-4, as 1e-5 leaves the small preset predicting one action)")
     ap.add_argument("--split", default="episode", choices=("episode", "house"),
                     help="validation split: 20%% of episodes, or 20%% by unseen houses "
                          "(native data: by house_seed; folders: needs scene.txt / meta.json "
@@ -100,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     import dataclasses
 
     from vln_jax.model.navigator import preset
-    from vln_jax.train.config import OptimConfig
+    from vln_jax.train.config import OptimConfig, default_lr
     from vln_jax.train.loop import train
 
     num_actions = args.num_actions
@@ -111,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
             from vln_jax.data.shards import load_manifest
 
             num_actions = 4 if config_from_dict(load_manifest(args.data).config).long_horizon else 3
-    ocfg = OptimConfig() if args.lr is None else OptimConfig(lr=args.lr)
+    ocfg = OptimConfig(lr=default_lr(args.preset) if args.lr is None else args.lr)
     cfg = dataclasses.replace(preset(args.preset), compute_dtype=args.precision,
                               num_actions=num_actions, memory=args.memory)
     from vln_jax.train.interrupt import TrainingStopped

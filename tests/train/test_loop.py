@@ -13,7 +13,7 @@ from vln_jax.model.navigator import preset
 from vln_jax.model.vision_config import vision_preset
 from vln_jax.train import data as data_mod
 from vln_jax.train.config import OptimConfig
-from vln_jax.train.loop import train
+from vln_jax.train.loop import checkpoint_lr, train
 
 WORDS = ["walk", "forward", "turn", "left", "right", "stop", "at", "the", "door", "table"]
 
@@ -85,6 +85,7 @@ def test_resume_matches_uninterrupted(dataset, tmp_path):
     conf = json.load(open(os.path.join(full_dir, "confusion.json")))
     assert np.asarray(conf["confusion_true_by_pred"]).shape == (3, 3)
     assert len(conf["per_action_accuracy"]) == 3
+    assert checkpoint_lr(os.path.join(full_dir, "checkpoints", "best")) == OCFG.lr  # DAgger --init's lr
     summ = conf["summary"]  # the majority-class floor beside the accuracy
     assert summ["accuracy"] == conf["accuracy"] and 0 < summ["majority_accuracy"] <= 1
     assert abs(sum(summ["predicted_share"].values()) - 1) < 1e-9

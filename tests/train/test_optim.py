@@ -346,6 +346,18 @@ def test_config_defaults_are_the_source_works():
     hash(c)  # static jit argument
 
 
+def test_runner_lr_per_preset():
+    """The runners' default lr: the source's 1e-5 for paper, 3e-4 for the randomly initialised
+    small preset (1e-5 leaves it predicting forward only; NOTES.md session 29)."""
+    from vln_jax.model.navigator import PRESETS
+    from vln_jax.train.config import PRESET_LR, default_lr
+
+    assert default_lr("paper") == OptimConfig().lr == 1e-5 and default_lr("small") == 3e-4
+    assert set(PRESET_LR) == set(PRESETS)  # every navigator preset has one
+    with pytest.raises(ConfigError, match=r"preset='tiny': must be one of \['paper', 'small'\]"):
+        default_lr("tiny")
+
+
 @pytest.mark.parametrize(
     "kwargs,field",
     [

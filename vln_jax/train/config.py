@@ -19,6 +19,21 @@ from vln_jax.config import ConfigError, _check_choice, _check_float, _check_int
 
 SCHEDULES: tuple[str, ...] = ("cosine_periodic", "warmup_cosine", "constant")
 
+# The runners' lr when --lr is not given, per navigator preset. paper: the source work's 1e-5.
+# small (randomly initialised, hidden 64): 3e-4, because 1e-5 never leaves the majority class.
+# Measured: session 28 on the H100 (869 episodes, 300 iterations at batch 16: validation
+# accuracy 0.475, every prediction forward) and session 29 on the CPU (160 episodes in 8 small
+# houses, 300 iterations at batch 16: 1e-5 stays at the majority floor 0.462; 3e-4 reaches 0.599
+# and predicts all three actions). NOTES.md, session 29.
+PRESET_LR: dict[str, float] = {"paper": 1e-5, "small": 3e-4}
+
+
+def default_lr(preset: str) -> float:
+    """The lr a training runner uses for navigator ``preset`` when none is given."""
+    if preset not in PRESET_LR:
+        raise ConfigError(f"preset={preset!r}: must be one of {sorted(PRESET_LR)}")
+    return PRESET_LR[preset]
+
 
 @dataclass(frozen=True)
 class OptimConfig:

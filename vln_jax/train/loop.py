@@ -335,6 +335,12 @@ def checkpoint_navigator_config(path: str) -> NavigatorConfig:
     return from_dict(NavigatorConfig, with_added_defaults(saved["navigator"]))
 
 
+def checkpoint_lr(path: str) -> float:
+    """The peak lr the checkpoint folder ``path`` was trained with (its config's ``optim.lr``;
+    OptimConfig's default for a config without an ``optim`` section)."""
+    return float(_read_ckpt_config(path).get("optim", {}).get("lr", OptimConfig().lr))
+
+
 def run_vocab_path(path: str) -> str:
     """The run's ``vocab.txt`` of a checkpoint folder ``<run>/checkpoints/<name>``."""
     return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(path))), "vocab.txt")
