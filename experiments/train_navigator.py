@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--lr", type=float, default=None,
                     help="AdamW lr (default per preset, vln_jax.train.config.PRESET_LR: paper 1e-5, the "
-                         "source's; small 3e-4, as 1e-5 leaves the small preset predicting one action)")
+                         "source's; small 3e-4, as 1e-5 leaves the small preset predicting one action; "
+                         "1e-5 with --language-init)")
     ap.add_argument("--split", default="episode", choices=("episode", "house"),
                     help="validation split: 20%% of episodes, or 20%% by unseen houses "
                          "(native data: by house_seed; folders: needs scene.txt / meta.json "
@@ -113,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
             from vln_jax.data.shards import load_manifest
 
             num_actions = 4 if config_from_dict(load_manifest(args.data).config).long_horizon else 3
-    ocfg = OptimConfig(lr=default_lr(args.preset) if args.lr is None else args.lr)
+    ocfg = OptimConfig(lr=default_lr(args.preset, args.language_init) if args.lr is None else args.lr)
     cfg = dataclasses.replace(preset(args.preset), compute_dtype=args.precision,
                               num_actions=num_actions, memory=args.memory)
     from vln_jax.train.interrupt import TrainingStopped

@@ -353,6 +353,7 @@ def test_runner_lr_per_preset():
     from vln_jax.train.config import PRESET_LR, default_lr
 
     assert default_lr("paper") == OptimConfig().lr == 1e-5 and default_lr("small") == 3e-4
+    assert default_lr("small", "minilm") == 1e-5  # a pretrained encoder is fine-tuned at the source's lr
     assert set(PRESET_LR) == set(PRESETS)  # every navigator preset has one
     with pytest.raises(ConfigError, match=r"preset='tiny': must be one of \['paper', 'small'\]"):
         default_lr("tiny")

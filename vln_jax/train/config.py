@@ -24,15 +24,19 @@ SCHEDULES: tuple[str, ...] = ("cosine_periodic", "warmup_cosine", "constant")
 # Measured: session 28 on the H100 (869 episodes, 300 iterations at batch 16: validation
 # accuracy 0.475, every prediction forward) and session 29 on the CPU (160 episodes in 8 small
 # houses, 300 iterations at batch 16: 1e-5 stays at the majority floor 0.462; 3e-4 reaches 0.599
-# and predicts all three actions). NOTES.md, session 29.
+# and predicts all three actions). NOTES.md, session 29. A pretrained language encoder
+# (--language-init) is fine-tuned at the source's 1e-5 whatever the preset, as the source
+# fine-tunes its pretrained BERT.
 PRESET_LR: dict[str, float] = {"paper": 1e-5, "small": 3e-4}
+PRETRAINED_LANGUAGE_LR: float = 1e-5
 
 
-def default_lr(preset: str) -> float:
-    """The lr a training runner uses for navigator ``preset`` when none is given."""
+def default_lr(preset: str, language_init: str | None = None) -> float:
+    """The lr a training runner uses for navigator ``preset`` when none is given
+    (:data:`PRETRAINED_LANGUAGE_LR` when the language encoder starts from ``language_init``)."""
     if preset not in PRESET_LR:
         raise ConfigError(f"preset={preset!r}: must be one of {sorted(PRESET_LR)}")
-    return PRESET_LR[preset]
+    return PRETRAINED_LANGUAGE_LR if language_init else PRESET_LR[preset]
 
 
 @dataclass(frozen=True)

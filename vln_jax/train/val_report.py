@@ -26,8 +26,8 @@ def summarise_confusion(confusion: Sequence[Sequence[int]] | np.ndarray,
     - ``accuracy``: trace / total (0 when empty);
     - ``majority_action`` / ``majority_accuracy``: the most frequent true action and the
       accuracy of always predicting it (its share of the true actions);
-    - ``predicted_share`` [A]: column sums / total, how often each action is predicted;
-    - ``above_majority``: accuracy - majority_accuracy (points of a fraction);
+    - ``predicted_share``: ``{action name: column sum / total}``, how often each is predicted;
+    - ``above_majority``: accuracy - majority_accuracy (a fraction, negative below the floor);
     - ``collapsed``: one action holds >= ``COLLAPSE_SHARE`` of the predictions;
     - ``dominant_prediction``: the most predicted action.
     """
