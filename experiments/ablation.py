@@ -44,6 +44,7 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -217,7 +218,7 @@ def run_step(step: Step, out: str, log=print) -> dict:  # noqa: ANN001
     logp = os.path.join(out, "logs", f"{step.name}.log")
     t0 = time.perf_counter()
     with open(logp, "w") as f:
-        rc = subprocess.call([sys.executable, "-m", *step.argv], stdout=f, stderr=subprocess.STDOUT)
+        rc = call_forwarding_sigterm([sys.executable, "-m", *step.argv], f)
     sec = time.perf_counter() - t0
     tail = open(logp).read().strip().splitlines()[-1:] or [""]
     log(f"{step.name}: rc={rc} {sec:.0f} s  {tail[0][:160]}")
@@ -233,6 +234,30 @@ def run_step(step: Step, out: str, log=print) -> dict:  # noqa: ANN001
     _write_json(marker, done)
     os.remove(started)
     return done
+
+
+def call_forwarding_sigterm(argv: list[str], logf) -> int:  # noqa: ANN001
+    """Run ``argv`` (output to ``logf``) and return its exit code. A SIGTERM to this process
+    (``timeout``, ``kill``, a scheduler's pre-emption) is passed on to the child, which
+    checkpoints and stops at its next step boundary; this process then waits for it and exits
+    with 143, so the killed table resumes inside that step instead of leaving an orphan that
+    still writes into --work."""
+    child = subprocess.Popen(argv, stdout=logf, stderr=subprocess.STDOUT)
+    stopped: list[int] = []
+
+    def forward(signum, _frame):  # noqa: ANN001
+        stopped.append(signum)
+        child.send_signal(signum)
+
+    previous = signal.signal(signal.SIGTERM, forward)
+    try:
+        rc = child.wait()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if stopped:
+        print(f"SIGTERM: the running step stopped with rc={rc}; a rerun resumes it", file=sys.stderr)
+        raise SystemExit(128 + signal.SIGTERM)
+    return rc
 
 
 def refuse_collapsed(step: Step) -> None:

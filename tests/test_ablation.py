@@ -208,3 +208,39 @@ def test_a_collapsed_teacher_forced_step_stops_the_table(tmp_path):
     with pytest.raises(RuntimeError, match=r"collapsed onto 'forward' \(validation accuracy 0.475, majority"):
         A.refuse_collapsed(step)
     assert A.parse(["--out", str(tmp_path), "--allow-collapsed"]).allow_collapsed
+
+
+def test_sigterm_reaches_the_running_step(tmp_path):
+    """``timeout`` / ``kill`` on the table stops its running step too (which checkpoints on
+    SIGTERM), and the table exits 143 with the step unfinished, so a rerun resumes it."""
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    (tmp_path / "slow_step.py").write_text(textwrap.dedent("""
+        import signal, sys, time
+        def stop(signum, frame):
+            open(sys.argv[1], "w").write("got SIGTERM")
+            sys.exit(143)
+        signal.signal(signal.SIGTERM, stop)
+        open(sys.argv[2], "w").write("started")
+        time.sleep(60)
+    """))
+    got, started, out = tmp_path / "got", tmp_path / "started", tmp_path / "o"
+    driver = (f"import sys; sys.path.insert(0, {str(tmp_path)!r}); from experiments import ablation as A; "
+              f"A.run_step(A.Step('t.slow', ('slow_step', {str(got)!r}, {str(started)!r})), {str(out)!r})")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), os.getcwd()]))
+    p = subprocess.Popen([sys.executable, "-c", driver], env=env, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while not started.exists():
+        assert time.time() - t0 < 60 and p.poll() is None, "the step never started"
+        time.sleep(0.05)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 143, err
+    assert got.read_text() == "got SIGTERM", "the child never saw the signal (an orphan)"
+    assert "a rerun resumes it" in err
+    assert not (out / "steps" / "t.slow.json").exists()
+    assert (out / "steps" / "t.slow.started.json").exists()
