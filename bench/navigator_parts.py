@@ -3,7 +3,7 @@
     python -m experiments.benchmark navigator_parts [--preset paper|small] [--batch 32]
         [--steps 64] [--precision tf32|fp32|bf16] [--impls jax,torch_eager,torch_compile]
         [--parts vision,language,recurrent] [--reps 5] [--warmup 2] [--timeout-s S]
-        [--out bench/results]
+        [--out bench/results] [--profile DIR [--profile-reps 3] [--top 20] [--keep-traces]]
 
 ``experiments.benchmark navigator`` times the whole step; this splits it into the three parts of
 ``vln_jax.model.flops.navigator_flops`` and times the forward and forward + backward of each on
@@ -27,6 +27,20 @@ compile time. Each implementation runs in its own subprocess (no memory pool or 
 implementation beside it). JSON, rewritten after each implementation:
 ``bench/results/navigator_parts_<device>.json``; the table gives each part's share of the sum
 and JAX's speed-up over each PyTorch variant per part.
+
+``--profile DIR``: after each part's timed reps, ``--profile-reps`` more run under the
+framework's profiler (``jax.profiler.trace(..., create_perfetto_trace=True)``;
+``torch.profiler.profile(activities=[CPU, CUDA])`` + ``export_chrome_trace``) and
+``bench.kernel_trace`` summarises the trace's device kernels, the same way for both: per rep,
+the wall time (under the profiler), device busy time (union of the kernels), the gap between
+them (launch overhead / host), the split by category (conv / gemm / transpose-copy / reduction /
+elementwise-fusion / other) and the ``--top`` kernels (ms, share of device time, calls, the HLO
+or aten op). Printed per part and mode, then one table of every category's ms per
+implementation. Written: ``DIR/kernels_<impl>.json`` (one small file per implementation,
+rewritten after each part and mode, so a child killed by ``--timeout-s`` -- the profile reps
+count inside it -- keeps what it finished) and a ``profile`` entry (the category table) in the
+results JSON. The raw traces (``DIR/raw_<impl>/``, tens of MB) are deleted unless
+``--keep-traces``. On the CPU there are no device kernels: the summaries say so in ``note``.
 """
 
 from __future__ import annotations
@@ -74,21 +88,94 @@ def _time(fn: Any, sync: Any, reps: int, warmup: int) -> tuple[float, float]:
     return first, float(np.median(ts))
 
 
+class Profile:
+    """``--profile``: the profiled reps' summaries of one implementation, written to
+    ``DIR/kernels_<impl>.json`` after each part and mode; raw traces under ``DIR/raw_<impl>``."""
+
+    def __init__(self, out_dir: str, impl: str, reps: int = 3, top: int = 20,
+                 keep_traces: bool = False, meta: dict[str, Any] | None = None):
+        self.out_dir, self.impl, self.reps, self.top = out_dir, impl, reps, top
+        self.keep_traces, self.meta = keep_traces, dict(meta or {})
+        self.path = kernels_path(out_dir, impl)
+        self.raw = os.path.join(out_dir, f"raw_{impl}")
+        self.summaries: list[dict[str, Any]] = []
+
+    def raw_path(self, part: str, mode: str, suffix: str = "") -> str:
+        os.makedirs(self.raw, exist_ok=True)
+        return os.path.join(self.raw, f"{part}_{mode.replace('+', '_')}{suffix}")
+
+    def add(self, part: str, mode: str, trace: Any, wall_s: float, timed_s: float) -> dict[str, Any]:
+        from bench import kernel_trace
+
+        s = {"impl": self.impl, "part": part, "mode": mode, "timed_ms": 1e3 * timed_s,
+             **kernel_trace.summarise(trace, self.reps, wall_s=wall_s, top=self.top)}
+        self.summaries.append(s)
+        doc = {"impl": self.impl, **self.meta, "summaries": self.summaries}
+        with open(self.path + ".tmp", "w") as f:
+            json.dump(doc, f, indent=1)
+        os.replace(self.path + ".tmp", self.path)
+        return s
+
+
+def kernels_path(out_dir: str, impl: str) -> str:
+    return os.path.join(out_dir, f"kernels_{impl}.json")
+
+
+def _profile_jax(prof: Profile, part: str, mode: str, fn: Any, timed_s: float) -> None:
+    """``prof.reps`` calls of ``fn()`` under ``jax.profiler.trace``, summarised."""
+    import shutil
+
+    import jax
+
+    from bench import kernel_trace
+
+    d = prof.raw_path(part, mode)
+    with jax.profiler.trace(d, create_perfetto_trace=True):
+        t0 = time.perf_counter()
+        for _ in range(prof.reps):
+            jax.block_until_ready(fn())
+        wall = time.perf_counter() - t0
+    prof.add(part, mode, kernel_trace.load_trace(kernel_trace.find_jax_trace(d)), wall, timed_s)
+    if not prof.keep_traces:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _profile_torch(prof: Profile, part: str, mode: str, fn: Any, sync: Any, cuda: bool,
+                   timed_s: float) -> None:
+    """``prof.reps`` calls of ``fn()`` under ``torch.profiler.profile``, summarised from its
+    Chrome trace."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from bench import kernel_trace
+
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    with profile(activities=acts) as p:
+        t0 = time.perf_counter()
+        for _ in range(prof.reps):
+            sync(fn())
+        wall = time.perf_counter() - t0
+    path = prof.raw_path(part, mode, ".json")
+    p.export_chrome_trace(path)
+    prof.add(part, mode, kernel_trace.load_trace(path), wall, timed_s)
+    if not prof.keep_traces:
+        os.remove(path)
+
+
 # ------------------------------------------------------------------------------------ JAX
 
 
 def jax_parts(cfg: Any, batch: int, steps: int, precision: str, reps: int, warmup: int,
-              names: tuple[str, ...] = PARTS) -> list[dict[str, Any]]:
+              names: tuple[str, ...] = PARTS, prof: Profile | None = None) -> list[dict[str, Any]]:
     import jax
 
     from bench.navigator import JAX_PRECISION
 
     with jax.default_matmul_precision(JAX_PRECISION[precision]):
-        return _jax_parts(cfg, batch, steps, precision, reps, warmup, names)
+        return _jax_parts(cfg, batch, steps, precision, reps, warmup, names, prof)
 
 
 def _jax_parts(cfg: Any, batch: int, steps: int, precision: str, reps: int, warmup: int,
-               names: tuple[str, ...]) -> list[dict[str, Any]]:
+               names: tuple[str, ...], prof: Profile | None) -> list[dict[str, Any]]:
     import dataclasses
 
     import jax
@@ -137,6 +224,8 @@ def _jax_parts(cfg: Any, batch: int, steps: int, precision: str, reps: int, warm
             compile_s = time.perf_counter() - t0
             _, s = _time(lambda c=compiled: c(*args), jax.block_until_ready, reps, warmup)
             rows.append({"impl": "jax", "part": part, "mode": mode, "s": s, "compile_s": compile_s})
+            if prof is not None:
+                _profile_jax(prof, part, mode, lambda c=compiled: c(*args), s)
             del compiled
     return rows
 
@@ -145,7 +234,8 @@ def _jax_parts(cfg: Any, batch: int, steps: int, precision: str, reps: int, warm
 
 
 def torch_parts(cfg: Any, batch: int, steps: int, precision: str, reps: int, warmup: int,
-                compiled: bool, names: tuple[str, ...] = PARTS) -> list[dict[str, Any]]:
+                compiled: bool, names: tuple[str, ...] = PARTS,
+                prof: Profile | None = None) -> list[dict[str, Any]]:
     import torch
 
     from bench import torch_navigator as tn
@@ -209,6 +299,9 @@ def torch_parts(cfg: Any, batch: int, steps: int, precision: str, reps: int, war
         for mode in ("forward", "forward+backward"):
             first, s = _time(lambda p=part, m=mode: run(p, m != "forward"), sync, reps, warmup)
             rows.append({"impl": impl, "part": part, "mode": mode, "s": s, "compile_s": first})
+            if prof is not None:
+                _profile_torch(prof, part, mode, lambda p=part, m=mode: run(p, m != "forward"),
+                               sync, dev == "cuda", s)
     return rows
 
 
@@ -216,14 +309,17 @@ def torch_parts(cfg: Any, batch: int, steps: int, precision: str, reps: int, war
 
 
 def run_impl(preset_name: str, impl: str, batch: int, steps: int, precision: str, reps: int,
-             warmup: int, names: tuple[str, ...] = PARTS) -> list[dict[str, Any]]:
-    """The rows of one implementation (``names``: the parts to time), in this process."""
+             warmup: int, names: tuple[str, ...] = PARTS,
+             prof: Profile | None = None) -> list[dict[str, Any]]:
+    """The rows of one implementation (``names``: the parts to time), in this process;
+    ``prof``: also profile each part after its timed reps (``--profile``)."""
     from vln_jax.model.navigator import preset
 
     cfg = preset(preset_name)
     if impl == "jax":
-        return jax_parts(cfg, batch, steps, precision, reps, warmup, names)
-    return torch_parts(cfg, batch, steps, precision, reps, warmup, impl == "torch_compile", names)
+        return jax_parts(cfg, batch, steps, precision, reps, warmup, names, prof)
+    return torch_parts(cfg, batch, steps, precision, reps, warmup, impl == "torch_compile", names,
+                       prof)
 
 
 def finish_rows(rows: list[dict[str, Any]], cfg: Any, batch: int, steps: int,
@@ -259,6 +355,29 @@ def speedups(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def _collect_profile(prof_dir: str, impl: str, keep_traces: bool) -> list[dict[str, Any]]:
+    """After a child: its kernel summaries (what it finished, if killed), printed; the raw
+    traces a killed child left are deleted unless ``keep_traces``."""
+    import shutil
+
+    from bench import kernel_trace
+
+    if not keep_traces:
+        shutil.rmtree(os.path.join(prof_dir, f"raw_{impl}"), ignore_errors=True)
+    path = kernels_path(prof_dir, impl)
+    if os.path.exists(path + ".tmp"):
+        os.remove(path + ".tmp")
+    if not os.path.exists(path):
+        print(f"{impl}: no kernel summary written ({path})")
+        return []
+    with open(path) as f:
+        got = json.load(f)["summaries"]
+    for s in got:
+        print(kernel_trace.format_summary(s, f"{impl} {s['part']} {s['mode']}"))
+    print(f"wrote {path}")
+    return got
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--preset", default="paper", choices=("paper", "small"))
@@ -271,6 +390,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--timeout-s", type=float, default=None, help="per implementation")
     ap.add_argument("--out", default="bench/results")
+    ap.add_argument("--profile", metavar="DIR", default=None,
+                    help="also profile each part: DIR/kernels_<impl>.json (see above)")
+    ap.add_argument("--profile-reps", type=int, default=3, help="reps under the profiler")
+    ap.add_argument("--top", type=int, default=20, help="kernels listed per part and mode")
+    ap.add_argument("--keep-traces", action="store_true",
+                    help="keep the raw traces (DIR/raw_<impl>/; large, nested: tar them)")
     ap.add_argument("--_impl", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     impls = [i for i in args.impls.split(",") if i]
@@ -285,13 +410,26 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             ap.error(f"--parts {p!r}: accepted {list(PARTS)}")
     if args.batch < 1 or args.steps < 1 or args.reps < 1:
         ap.error("--batch, --steps and --reps must be >= 1")
+    if args.profile_reps < 1 or args.top < 1:
+        ap.error("--profile-reps and --top must be >= 1")
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    prof_dir = None if args.profile is None else os.path.abspath(args.profile)  # child's cwd differs
     if args._impl:  # child: one implementation, its rows as one JSON line
+        prof = None
+        if prof_dir is not None:
+            os.makedirs(prof_dir, exist_ok=True)
+            prof = Profile(prof_dir, args._impl, args.profile_reps, args.top, args.keep_traces,
+                           meta={"config": {"preset": args.preset, "batch": args.batch,
+                                            "steps": args.steps, "precision": args.precision,
+                                            "profile_reps": args.profile_reps},
+                                 "units": "ms per rep; share of the summed kernel time",
+                                 "see": "bench/kernel_trace.py (summarise)"})
         rows = run_impl(args.preset, args._impl, args.batch, args.steps, args.precision,
-                        args.reps, args.warmup, names)
+                        args.reps, args.warmup, names, prof)
         print(ROW_TAG + json.dumps(rows), flush=True)
         return {"rows": rows}
 
+    from bench import kernel_trace
     from bench.common import device_info, print_table, write_result
     from bench.navigator import _is_oom, peak_flops
     from vln_jax.model.navigator import preset
@@ -300,11 +438,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     info = device_info()
     peak = peak_flops(info["device_kind"], args.precision)
     rows: list[dict[str, Any]] = []
+    summaries: list[dict[str, Any]] = []  # --profile: every implementation's kernel summaries
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
     def payload() -> dict[str, Any]:
         finish_rows(rows, cfg, args.batch, args.steps, peak)
-        return {
+        extra = {} if prof_dir is None else {"profile": {
+            "dir": prof_dir, "reps": args.profile_reps,
+            "files": [kernels_path(prof_dir, i) for i in impls
+                      if os.path.exists(kernels_path(prof_dir, i))],
+            "categories_ms_per_rep": kernel_trace.category_rows(summaries)}}
+        return {**extra,
             "config": {"preset": args.preset, "batch": args.batch, "steps": args.steps,
                        "precision": args.precision, "impls": impls, "parts": list(names),
                        "reps": args.reps, "warmup": args.warmup, "peak_flops": peak,
@@ -321,6 +465,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                args.preset, "--batch", str(args.batch), "--steps", str(args.steps),
                "--precision", args.precision, "--reps", str(args.reps), "--warmup", str(args.warmup),
                "--parts", ",".join(names)]
+        if prof_dir is not None:
+            cmd += ["--profile", prof_dir, "--profile-reps", str(args.profile_reps),
+                    "--top", str(args.top)] + (["--keep-traces"] if args.keep_traces else [])
+            os.makedirs(prof_dir, exist_ok=True)
+            for stale in (kernels_path(prof_dir, impl), kernels_path(prof_dir, impl) + ".tmp"):
+                if os.path.exists(stale):  # an earlier run's file would pass for this one's
+                    os.remove(stale)
         try:
             out = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=args.timeout_s)
         except subprocess.TimeoutExpired as e:
@@ -337,6 +488,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             tail = (out.stderr or out.stdout)[-600:]
             rows.append({"impl": impl, "status": "oom" if _is_oom(Exception(tail)) else "error",
                          "error": f"exit {out.returncode}: {tail}"})
+        if prof_dir is not None:
+            summaries += _collect_profile(prof_dir, impl, args.keep_traces)
         result = payload()
         write_result("navigator_parts", result, args.out)  # after every implementation
     print_table([r for r in rows if "s" in r], COLS,
@@ -345,6 +498,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if result["speedups"]:
         print_table(result["speedups"], ("part", "mode", "jax_over_torch_eager",
                                           "jax_over_torch_compile"), "JAX speed-up per part")
+    if prof_dir is not None:
+        print_table(kernel_trace.category_rows(summaries), ("part", "mode", "category", *impls),
+                    f"device ms per rep by kernel category (under the profiler; {prof_dir})")
     bad = [r for r in rows if r.get("status") != "ok"]
     for r in bad:
         print(f"{r['impl']}: {r['status']}: {r.get('error', '')[:300]}")
