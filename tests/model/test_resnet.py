@@ -368,3 +368,63 @@ def test_max_pool_and_batch_norm_match_torch() -> None:
     np.testing.assert_allclose(
         np.asarray(new["var"]), bn_t.running_var.numpy(), rtol=1e-5, atol=1e-6
     )
+
+
+def test_max_pool_gradient_matches_torch_with_ties() -> None:
+    """The mask-based backward credits each window's first maximum, as torch's saved indices do,
+    also when a window holds equal values (ReLU zeros, repeated pixels)."""
+    rng = np.random.default_rng(5)
+    x = rng.standard_normal((2, 4, 11, 9)).astype(np.float32)
+    x[0, :, 2:6, 3:7] = 0.5  # a plateau: ties inside windows
+    x[1] = np.maximum(x[1], 0.0)  # ReLU zeros
+    g = rng.standard_normal((2, 4, 6, 5)).astype(np.float32)
+    xt = torch.from_numpy(x).requires_grad_(True)
+    (nn.MaxPool2d(3, 2, 1)(xt) * torch.from_numpy(g)).sum().backward()
+    ref = xt.grad.numpy().transpose(0, 2, 3, 1)
+    gj = jnp.asarray(g.transpose(0, 2, 3, 1))
+    f = jax.jit(jax.grad(lambda v: jnp.sum(conv.max_pool(v) * gj)))
+    dx = np.asarray(f(jnp.asarray(x.transpose(0, 2, 3, 1))))
+    np.testing.assert_allclose(dx, ref, rtol=1e-6, atol=1e-6)
+    # other window / stride / padding, under vmap (the ResNet pools one image at a time)
+    for window, stride, padding in ((2, 2, 0), (3, 1, 1), (3, 3, 0)):
+        xt = torch.from_numpy(x).requires_grad_(True)
+        out = nn.MaxPool2d(window, stride, padding)(xt)
+        gg = rng.standard_normal(out.shape).astype(np.float32)
+        (out * torch.from_numpy(gg)).sum().backward()
+        ggj = jnp.asarray(gg.transpose(0, 2, 3, 1))
+
+        def loss(v, w=window, s=stride, p=padding, gw=ggj):  # noqa: ANN001, ANN202
+            return jnp.sum(jax.vmap(lambda im: conv.max_pool(im, window=w, stride=s, padding=p))(v) * gw)
+
+        dx = np.asarray(jax.grad(loss)(jnp.asarray(x.transpose(0, 2, 3, 1))))
+        np.testing.assert_allclose(dx, xt.grad.numpy().transpose(0, 2, 3, 1), rtol=1e-6, atol=1e-6,
+                                   err_msg=f"window {window} stride {stride} padding {padding}")
+
+
+def test_conv_batch_norm_folded_equals_conv_then_batch_norm() -> None:
+    """The folded conv + inference BN is the same function as conv2d then batch_norm, with the
+    same gradients for the kernel, gamma and beta and none for the running statistics."""
+    rng = np.random.default_rng(6)
+    x = jnp.asarray(rng.standard_normal((2, 9, 8, 5)), jnp.float32)  # [N, H, W, Ci]
+    cp = {"kernel": jnp.asarray(rng.standard_normal((3, 3, 5, 7)) * 0.3, jnp.float32),
+          "bias": jnp.asarray(rng.standard_normal(7), jnp.float32)}
+    bp = {"scale": jnp.asarray(rng.uniform(0.5, 1.5, 7), jnp.float32),
+          "bias": jnp.asarray(rng.standard_normal(7), jnp.float32),
+          "mean": jnp.asarray(rng.standard_normal(7), jnp.float32),
+          "var": jnp.asarray(rng.uniform(0.2, 2.0, 7), jnp.float32)}
+
+    def unfolded(c, b):  # noqa: ANN001, ANN202
+        return conv.batch_norm(b, conv.conv2d(c, x, stride=2, padding=1), eps=1e-5)
+
+    def folded(c, b):  # noqa: ANN001, ANN202
+        return conv.conv2d_batch_norm(c, b, x, stride=2, padding=1, eps=1e-5)
+
+    with jax.default_matmul_precision("highest"):
+        np.testing.assert_allclose(np.asarray(folded(cp, bp)), np.asarray(unfolded(cp, bp)),
+                                   rtol=1e-5, atol=1e-5)
+        w = jnp.asarray(rng.standard_normal((2, 5, 4, 7)), jnp.float32)
+        ga = jax.grad(lambda c, b: jnp.sum(folded(c, b) * w), argnums=(0, 1))(cp, bp)
+        gb = jax.grad(lambda c, b: jnp.sum(unfolded(c, b) * w), argnums=(0, 1))(cp, bp)
+    for a, b in zip(jax.tree.leaves(ga), jax.tree.leaves(gb), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+    assert not np.any(np.asarray(ga[1]["mean"])) and not np.any(np.asarray(ga[1]["var"]))

@@ -17,7 +17,9 @@ return float32 (bf16 kernels from ``nn.cast_matrices`` -> bf16 convs, float32 no
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Iterator
 
 import jax
 import jax.numpy as jnp
@@ -131,6 +133,33 @@ def batch_norm(params: Params, x: jax.Array, *, eps: float = 1e-5) -> jax.Array:
     return (x - mean) * inv.astype(x.dtype) + params["bias"].astype(x.dtype)
 
 
+def conv2d_batch_norm(
+    conv_params: Params,
+    bn_params: Params,
+    x: jax.Array,  # [..., H, W, C_in]
+    *,
+    stride: int | tuple[int, int] = 1,
+    padding: int | tuple[int, int] = 0,
+    eps: float = 1e-5,
+) -> jax.Array:  # [..., H_out, W_out, C_out] float32
+    """``batch_norm(bn, conv2d(conv, x))`` with the inference-mode BatchNorm folded into the conv:
+    kernel * s and bias - mean * s, s = scale / sqrt(var + eps) per output channel.
+
+    The same function (up to rounding), but one pass fewer over the activation: the affine rides
+    on the conv's bias (which XLA can fuse into the conv, with a following ReLU), and the backward
+    takes gamma / beta's gradients from the conv's kernel / bias gradients instead of another
+    reduction over the activation. Running statistics get no gradient, as in ``batch_norm``.
+    """
+    k = conv_params["kernel"]  # [kh, kw, C_in, C_out]
+    mean = lax.stop_gradient(bn_params["mean"])  # [C_out]
+    inv = bn_params["scale"] * lax.rsqrt(lax.stop_gradient(bn_params["var"]) + eps)  # [C_out]
+    bias = bn_params["bias"] - mean * inv  # [C_out]
+    if "bias" in conv_params:
+        bias = bias + conv_params["bias"] * inv
+    folded = {"kernel": (k.astype(jnp.float32) * inv).astype(k.dtype), "bias": bias}
+    return conv2d(folded, x, stride=stride, padding=padding)
+
+
 def batch_norm_train(
     params: Params,
     x: jax.Array,  # [..., H, W, C]
@@ -206,6 +235,68 @@ def group_norm(
 # ---------------------------------------------------------------------------------------------
 
 
+def _max_pool_forward(x: jax.Array, window: int, stride: int, padding: int) -> jax.Array:
+    lead = x.ndim - 3
+    dims = (1,) * lead + (window, window, 1)
+    strides = (1,) * lead + (stride, stride, 1)
+    pads = ((0, 0),) * lead + ((padding, padding), (padding, padding), (0, 0))
+    return lax.reduce_window(x, -jnp.inf, lax.max, dims, strides, pads)
+
+
+def _window_taps(
+    x: jax.Array, window: int, stride: int, padding: int, out_hw: tuple[int, int]
+) -> Iterator[tuple[int, int, jax.Array]]:
+    """(i, j, tap): tap [..., H_out, W_out, C] = the -inf padded x at (i + stride*oh, j + stride*ow),
+    in torch's scan order (window row, then column)."""
+    lead = x.ndim - 3
+    xp = jnp.pad(x, ((0, 0),) * lead + ((padding, padding), (padding, padding), (0, 0)),
+                 constant_values=-jnp.inf)  # [..., H+2p, W+2p, C]
+    ho, wo = out_hw
+    for i in range(window):
+        for j in range(window):
+            start = (0,) * lead + (i, j, 0)
+            limit = xp.shape[:lead] + (i + (ho - 1) * stride + 1, j + (wo - 1) * stride + 1, xp.shape[-1])
+            yield i, j, lax.slice(xp, start, limit, (1,) * lead + (stride, stride, 1))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3))
+def _max_pool(x: jax.Array, window: int, stride: int, padding: int) -> jax.Array:
+    return _max_pool_forward(x, window, stride, padding)
+
+
+def _max_pool_fwd(x, window, stride, padding):  # noqa: ANN001, ANN202
+    y = _max_pool_forward(x, window, stride, padding)
+    return y, (x, y)
+
+
+def _max_pool_bwd(window, stride, padding, res, g):  # noqa: ANN001, ANN202
+    """The gradient goes to the first maximum of each window in scan order, as torch's
+    ``max_pool2d`` backward (its saved indices) does. Written as window*window masked, strided
+    pads of ``g`` that XLA fuses into one pass over dx: the default ``reduce_window`` gradient is
+    a ``select_and_scatter``, a scatter with atomics on GPU."""
+    x, y = res  # x [..., H, W, C], y [..., H_out, W_out, C]
+    lead = x.ndim - 3
+    ho, wo = y.shape[-3], y.shape[-2]
+    hp, wp = x.shape[-3] + 2 * padding, x.shape[-2] + 2 * padding
+    taken = jnp.zeros(y.shape, bool)  # [..., H_out, W_out, C] a window's max already credited
+    dxp = jnp.zeros(x.shape[:-3] + (hp, wp, x.shape[-1]), g.dtype)  # [..., H+2p, W+2p, C]
+    for i, j, tap in _window_taps(x, window, stride, padding, (ho, wo)):
+        hit = (tap == y) & ~taken  # [..., H_out, W_out, C]
+        taken = taken | hit
+        gi = jnp.where(hit, g, jnp.zeros((), g.dtype))
+        pad = ((0, 0, 0),) * lead + (
+            (i, hp - i - (ho - 1) * stride - 1, stride - 1),
+            (j, wp - j - (wo - 1) * stride - 1, stride - 1),
+            (0, 0, 0),
+        )
+        dxp = dxp + lax.pad(gi, jnp.zeros((), g.dtype), pad)
+    h, w = x.shape[-3], x.shape[-2]
+    return (dxp[..., padding : padding + h, padding : padding + w, :],)
+
+
+_max_pool.defvjp(_max_pool_fwd, _max_pool_bwd)
+
+
 def max_pool(
     x: jax.Array,  # [..., H, W, C]
     *,
@@ -213,13 +304,14 @@ def max_pool(
     stride: int = 2,
     padding: int = 1,
 ) -> jax.Array:  # [..., H_out, W_out, C]
-    """``torch.nn.MaxPool2d(window, stride, padding)`` (ceil_mode=False): pads with -inf."""
-    lead = x.ndim - 3
-    dims = (1,) * lead + (window, window, 1)
-    strides = (1,) * lead + (stride, stride, 1)
-    pads = ((0, 0),) * lead + ((padding, padding), (padding, padding), (0, 0))
-    # a Python -inf init lets JAX recognise the max monoid (differentiable reduce_window_max)
-    return lax.reduce_window(x, -jnp.inf, lax.max, dims, strides, pads)
+    """``torch.nn.MaxPool2d(window, stride, padding)`` (ceil_mode=False): pads with -inf.
+
+    The forward is a ``reduce_window``; the backward credits the first maximum of each window
+    (torch's tie rule) through masked strided pads instead of a scatter (see ``_max_pool_bwd``).
+    """
+    if x.ndim < 3:
+        raise ValueError(f"max_pool: x must be [..., H, W, C], got shape {x.shape}")
+    return _max_pool(x, window, stride, padding)
 
 
 def global_avg_pool(x: jax.Array) -> jax.Array:

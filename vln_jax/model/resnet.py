@@ -144,23 +144,23 @@ def apply_feature_map(
     _check_input(params, x, cfg)
     eps = cfg.bn_eps if cfg is not None else 1e-5
 
-    def bn(p: Params, h: jax.Array) -> jax.Array:
+    def conv_bn(conv_p: Params, bn_p: Params, h: jax.Array, stride: int, padding: int) -> jax.Array:
         if batch_stats:
-            return conv.batch_norm_train(p, h, eps=eps, axis_name=axis_name)[0]
-        return conv.batch_norm(p, h, eps=eps)
+            y = conv.conv2d(conv_p, h, stride=stride, padding=padding)
+            return conv.batch_norm_train(bn_p, y, eps=eps, axis_name=axis_name)[0]
+        # inference-mode BN folded into the conv's kernel and bias (one pass fewer)
+        return conv.conv2d_batch_norm(conv_p, bn_p, h, stride=stride, padding=padding, eps=eps)
 
     relu = jax.nn.relu
-    h = conv.conv2d(params["stem"]["conv"], x, stride=2, padding=3)  # [H/2, W/2, C0]
-    h = relu(bn(params["stem"]["bn"], h))
+    h = relu(conv_bn(params["stem"]["conv"], params["stem"]["bn"], x, 2, 3))  # [H/2, W/2, C0]
     h = conv.max_pool(h, window=3, stride=2, padding=1)  # [H/4, W/4, C0]
     for s, stage in enumerate(params["stages"]):
         for b, blk in enumerate(stage):
             stride = _block_stride(s, b)
-            y = conv.conv2d(blk["conv1"], h, stride=stride, padding=1)  # [h', w', Co]
-            y = relu(bn(blk["bn1"], y))
-            y = bn(blk["bn2"], conv.conv2d(blk["conv2"], y, stride=1, padding=1))
+            y = relu(conv_bn(blk["conv1"], blk["bn1"], h, stride, 1))  # [h', w', Co]
+            y = conv_bn(blk["conv2"], blk["bn2"], y, 1, 1)  # [h', w', Co]
             if "down_conv" in blk:
-                h = bn(blk["down_bn"], conv.conv2d(blk["down_conv"], h, stride=stride))
+                h = conv_bn(blk["down_conv"], blk["down_bn"], h, stride, 0)  # [h', w', Co]
             h = relu(y + h)  # [h', w', Co]
     return h
 
