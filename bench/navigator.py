@@ -248,12 +248,13 @@ def torch_row(cfg, ocfg, batch: int, steps: int, precision: str, reps: int, warm
 
 
 def run_row(preset_name: str, impl: str, precision: str, batch: int, steps: int, reps: int,
-            warmup: int, device_kind: str) -> dict[str, Any]:
-    """One row in this process; an OOM or failure becomes a row with that status."""
+            warmup: int, device_kind: str, scan_unroll: int = 1) -> dict[str, Any]:
+    """One row in this process; an OOM or failure becomes a row with that status.
+    ``scan_unroll``: the JAX navigator's ``NavigatorConfig.scan_unroll`` (PyTorch loops in Python)."""
     from vln_jax.model.navigator import preset
     from vln_jax.train.config import OptimConfig
 
-    cfg, ocfg = preset(preset_name), OptimConfig()
+    cfg, ocfg = dataclasses.replace(preset(preset_name), scan_unroll=scan_unroll), OptimConfig()
     peak = peak_flops(device_kind, precision)
     try:
         if impl == "jax":
@@ -280,7 +281,7 @@ def run_row_isolated(args: argparse.Namespace, impl: str, precision: str, batch:
 
     cmd = [sys.executable, "-m", "bench.navigator", "--_row", f"{impl},{precision},{batch}",
            "--_device-kind", device_kind, "--preset", args.preset, "--steps", str(args.steps),
-           "--reps", str(args.reps), "--warmup", str(args.warmup)]
+           "--reps", str(args.reps), "--warmup", str(args.warmup), "--scan-unroll", str(args.scan_unroll)]
     base = {"impl": impl, "precision": precision, "batch": batch, "steps": args.steps}
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ)
@@ -336,6 +337,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--grace-s", type=float, default=120.0)
     ap.add_argument("--in-process", action="store_true",
                     help="run every row in this process (default: one subprocess per row)")
+    ap.add_argument("--scan-unroll", type=int, default=1,
+                    help="JAX: recurrent steps per loop iteration of the scan (NavigatorConfig.scan_unroll)")
     ap.add_argument("--_row", help=argparse.SUPPRESS)
     ap.add_argument("--_device-kind", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -347,7 +350,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
         impl, prec, batch = args._row.split(",")
         r = run_row(args.preset, impl, prec, int(batch), args.steps, args.reps, args.warmup,
-                    args._device_kind or "")
+                    args._device_kind or "", args.scan_unroll)
         print(ROW_TAG + json.dumps(r), flush=True)
         return r
 
@@ -377,7 +380,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from vln_jax.model.navigator import preset
     from vln_jax.train.config import OptimConfig
 
-    cfg = preset(args.preset)
+    if not 1 <= args.scan_unroll <= args.steps:
+        ap.error(f"--scan-unroll {args.scan_unroll}: accepted 1..--steps ({args.steps})")
+    cfg = dataclasses.replace(preset(args.preset), scan_unroll=args.scan_unroll)
     ocfg = OptimConfig()
     info = device_info()
     fl = flops_mod.navigator_flops(cfg, args.steps)
@@ -446,7 +451,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         t_row = time.perf_counter()
         if args.in_process:
             r = run_row(args.preset, impl, prec, batch, args.steps, args.reps, args.warmup,
-                        info["device_kind"])
+                        info["device_kind"], args.scan_unroll)
             gc.collect()
         else:
             left = None if args.budget_s is None else args.budget_s + args.grace_s - spent

@@ -65,6 +65,21 @@ def test_scan_equals_manual_recurrence(model):
         np.testing.assert_allclose(np.asarray(logits), np.asarray(out.logits[t]), rtol=1e-4, atol=1e-5)
 
 
+def test_scan_unroll_is_the_same_function(model):
+    """``NavigatorConfig.scan_unroll`` only changes how the loop is compiled (3 does not divide
+    T = 4: the remainder step too)."""
+    params, _ = model
+    ids, mask, rgb, depth = episode(4)
+    lang = nav.encode_language(params, ids, mask, CFG)
+    vis = nav.visual_tokens(params, rgb, depth, CFG)
+    ref = jax.jit(nav.scan_steps)(params, lang, mask, vis)
+    got = jax.jit(functools.partial(nav.scan_steps, unroll=3))(params, lang, mask, vis)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="scan_unroll"):
+        dataclasses.replace(CFG, scan_unroll=0)
+
+
 def test_causal_future_frames_do_not_change_past_logits(model):
     params, apply = model
     ids, mask, rgb, depth = episode(2)

@@ -125,7 +125,7 @@ def test_max_rows_run_the_fitted_batch_and_step_down_once_on_oom(tmp_path, monke
 
     ran = []
 
-    def fake_row(preset, impl, prec, batch, steps, reps, warmup, kind):  # noqa: ANN001, ANN202
+    def fake_row(preset, impl, prec, batch, steps, reps, warmup, kind, scan_unroll=1):  # noqa: ANN001, ANN202
         ran.append((impl, batch))
         if impl == "jax" and batch > 24:
             return {"impl": impl, "precision": prec, "batch": batch, "steps": steps, "status": "oom"}
@@ -155,14 +155,16 @@ def test_isolated_jax_rows_preallocate_their_pool(monkeypatch):
 
     def fake_run(cmd, env, **_):  # noqa: ANN001, ANN202
         seen[cmd[cmd.index("--_row") + 1].split(",")[0]] = env
+        seen["scan_unroll"] = cmd[cmd.index("--scan-unroll") + 1]
         return subprocess.CompletedProcess(cmd, 0, stdout=bench_nav.ROW_TAG + '{"status": "ok"}', stderr="")
 
     monkeypatch.setattr(subprocess, "run", fake_run)
     monkeypatch.setenv("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # what main sets for the parent
     monkeypatch.delenv("XLA_PYTHON_CLIENT_MEM_FRACTION", raising=False)
-    args = argparse.Namespace(preset="small", steps=2, reps=1, warmup=0)
+    args = argparse.Namespace(preset="small", steps=2, reps=1, warmup=0, scan_unroll=2)
     for impl in ("jax", "torch_eager"):
         assert bench_nav.run_row_isolated(args, impl, "tf32", 2, "cpu", None) == {"status": "ok"}
+    assert seen["scan_unroll"] == "2", "the child row gets the parent's --scan-unroll"
     assert seen["jax"]["XLA_PYTHON_CLIENT_PREALLOCATE"] == "true"
     assert seen["jax"]["XLA_PYTHON_CLIENT_MEM_FRACTION"] == bench_nav.JAX_MEM_FRACTION == "0.94"
     assert seen["torch_eager"]["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"

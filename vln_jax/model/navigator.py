@@ -76,9 +76,14 @@ class NavigatorConfig:
     compute_dtype: str = "float32"  # matmul dtype: "float32" or "bfloat16" (f32 master weights)
     memory: str = "none"  # one of MEMORY_KINDS: none | short_long | topological | combined
     memory_cfg: MemoryConfig = dataclasses.field(default_factory=MemoryConfig)
+    # recurrent steps per loop iteration of the teacher-forced scan (``lax.scan(unroll=...)``):
+    # the same function; larger values compile longer and may run faster on a GPU, where each
+    # of the T steps is a handful of small kernels (a speed knob, measured by bench.navigator)
+    scan_unroll: int = 1
 
     def __post_init__(self) -> None:
         _check_int(self, "lxrt_layers", 1, 24)
+        _check_int(self, "scan_unroll", 1, 1024)
         _check_int(self, "num_actions", 3, 4)
         _check_float(self, "visual_dropout", 0.0, 0.9)
         _check_choice(self, "compute_dtype", COMPUTE_DTYPES)
@@ -229,24 +234,26 @@ def apply(params: Params, ids: jax.Array, mask: jax.Array, rgb: jax.Array, depth
     vis = visual_tokens(params, rgb, depth, cfg, deterministic=deterministic, key=key)  # [T, H]
     if cfg.memory != "none":
         return recur(params, lang, mask, vis, cfg, bank=bank, return_attention=return_attention)
-    out = scan_steps(params, lang, mask, vis)
+    out = scan_steps(params, lang, mask, vis, unroll=cfg.scan_unroll)
     if not return_attention:
         out = out._replace(lang_attention=None, visual_attention=None)
     return out
 
 
-def scan_steps(params: Params, lang: jax.Array, lang_mask: jax.Array, vis: jax.Array) -> Outputs:
+def scan_steps(params: Params, lang: jax.Array, lang_mask: jax.Array, vis: jax.Array, *,
+               unroll: int = 1) -> Outputs:
     """The recurrence without memory: lang [L, H] (:func:`encode_language`), lang_mask [L],
     vis [T, H] (:func:`visual_tokens`) -> :class:`Outputs` with the attention weights.
     ``params``: the compute params (:func:`compute_params`). The language keys / values are
-    projected once, then :func:`step` is scanned over T from the [CLS] token."""
+    projected once, then :func:`step` is scanned over T from the [CLS] token, ``unroll`` steps
+    per loop iteration (``NavigatorConfig.scan_unroll``)."""
     lang_kv = lxrt.language_kv(params["lxrt"], lang)  # ([N, L, nh, dh], [N, L, nh, dh])
 
     def body(state, v):
         new_state, logits, w = step(params, state, v, lang, lang_mask, lang_kv)
         return new_state, (logits, new_state, w)
 
-    _, (logits, states, (w_lang, w_vis)) = jax.lax.scan(body, lang[0], vis)
+    _, (logits, states, (w_lang, w_vis)) = jax.lax.scan(body, lang[0], vis, unroll=unroll)
     return Outputs(logits, states, w_lang, w_vis)
 
 
@@ -327,7 +334,8 @@ def recur(params: Params, lang: jax.Array, mask: jax.Array, vis: jax.Array, cfg:
         carry, logits, w = memory_step(params, carry, v, lang, mask, cfg, bank, lang_kv)
         return carry, (logits, carry.state, w)
 
-    _, (logits, states, (w_lang, w_vis)) = jax.lax.scan(body, init_carry(lang, cfg), vis)
+    _, (logits, states, (w_lang, w_vis)) = jax.lax.scan(body, init_carry(lang, cfg), vis,
+                                                        unroll=cfg.scan_unroll)
     if not return_attention:
         w_lang = w_vis = None
     return Outputs(logits, states, w_lang, w_vis)
