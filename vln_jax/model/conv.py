@@ -308,6 +308,7 @@ def max_pool(
 
     The forward is a ``reduce_window``; the backward credits the first maximum of each window
     (torch's tie rule) through masked strided pads instead of a scatter (see ``_max_pool_bwd``).
+    A ``jax.custom_vjp``: reverse mode (``grad`` / ``vjp``) only, no ``jvp`` through it.
     """
     if x.ndim < 3:
         raise ValueError(f"max_pool: x must be [..., H, W, C], got shape {x.shape}")
