@@ -106,14 +106,12 @@ class Profile:
 
     def add(self, part: str, mode: str, trace: Any, wall_s: float, timed_s: float) -> dict[str, Any]:
         from bench import kernel_trace
+        from vln_jax.data.shards import write_json  # atomic: temp file + rename
 
         s = {"impl": self.impl, "part": part, "mode": mode, "timed_ms": 1e3 * timed_s,
              **kernel_trace.summarise(trace, self.reps, wall_s=wall_s, top=self.top)}
         self.summaries.append(s)
-        doc = {"impl": self.impl, **self.meta, "summaries": self.summaries}
-        with open(self.path + ".tmp", "w") as f:
-            json.dump(doc, f, indent=1)
-        os.replace(self.path + ".tmp", self.path)
+        write_json(self.path, {"impl": self.impl, **self.meta, "summaries": self.summaries})
         return s
 
 
