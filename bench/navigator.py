@@ -192,7 +192,7 @@ def _jax_row(cfg, ocfg, batch: int, steps: int, precision: str, reps: int, warmu
     if "bytes_limit" in stats:
         row["bytes_limit_gib"] = stats["bytes_limit"] / 2**30
     row.update(compile_s=compile_s, loss=float(out[2]["loss"]), min_step_s=float(min(ts)),
-               devices=mesh.size)
+               devices=mesh.size, scan_unroll=navigator.resolved_scan_unroll(cfg))
     del params, opt, b, out, compiled
     gc.collect()
     return row
@@ -248,7 +248,7 @@ def torch_row(cfg, ocfg, batch: int, steps: int, precision: str, reps: int, warm
 
 
 def run_row(preset_name: str, impl: str, precision: str, batch: int, steps: int, reps: int,
-            warmup: int, device_kind: str, scan_unroll: int = 1) -> dict[str, Any]:
+            warmup: int, device_kind: str, scan_unroll: int = 0) -> dict[str, Any]:
     """One row in this process; an OOM or failure becomes a row with that status.
     ``scan_unroll``: the JAX navigator's ``NavigatorConfig.scan_unroll`` (PyTorch loops in Python)."""
     from vln_jax.model.navigator import preset
@@ -337,8 +337,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--grace-s", type=float, default=120.0)
     ap.add_argument("--in-process", action="store_true",
                     help="run every row in this process (default: one subprocess per row)")
-    ap.add_argument("--scan-unroll", type=int, default=1,
-                    help="JAX: recurrent steps per loop iteration of the scan (NavigatorConfig.scan_unroll)")
+    ap.add_argument("--scan-unroll", type=int, default=0,
+                    help="JAX: recurrent steps per loop iteration of the scan (NavigatorConfig.scan_unroll; "
+                         "0: its auto default, 8 on GPU and 1 on CPU)")
     ap.add_argument("--_row", help=argparse.SUPPRESS)
     ap.add_argument("--_device-kind", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -380,8 +381,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from vln_jax.model.navigator import preset
     from vln_jax.train.config import OptimConfig
 
-    if not 1 <= args.scan_unroll <= args.steps:
-        ap.error(f"--scan-unroll {args.scan_unroll}: accepted 1..--steps ({args.steps})")
+    if not 0 <= args.scan_unroll <= args.steps:
+        ap.error(f"--scan-unroll {args.scan_unroll}: accepted 0 (auto) or 1..--steps ({args.steps})")
     cfg = dataclasses.replace(preset(args.preset), scan_unroll=args.scan_unroll)
     ocfg = OptimConfig()
     info = device_info()

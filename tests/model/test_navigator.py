@@ -77,7 +77,11 @@ def test_scan_unroll_is_the_same_function(model):
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="scan_unroll"):
-        dataclasses.replace(CFG, scan_unroll=0)
+        dataclasses.replace(CFG, scan_unroll=-1)
+    auto = dataclasses.replace(CFG, scan_unroll=0)  # the default: per backend
+    assert nav.resolved_scan_unroll(auto, "gpu") == nav.AUTO_SCAN_UNROLL["gpu"] > 1
+    assert nav.resolved_scan_unroll(auto, "cpu") == 1 == nav.resolved_scan_unroll(auto)
+    assert nav.resolved_scan_unroll(dataclasses.replace(CFG, scan_unroll=3), "gpu") == 3
 
 
 def test_causal_future_frames_do_not_change_past_logits(model):

@@ -125,7 +125,7 @@ def test_max_rows_run_the_fitted_batch_and_step_down_once_on_oom(tmp_path, monke
 
     ran = []
 
-    def fake_row(preset, impl, prec, batch, steps, reps, warmup, kind, scan_unroll=1):  # noqa: ANN001, ANN202
+    def fake_row(preset, impl, prec, batch, steps, reps, warmup, kind, scan_unroll=0):  # noqa: ANN001, ANN202
         ran.append((impl, batch))
         if impl == "jax" and batch > 24:
             return {"impl": impl, "precision": prec, "batch": batch, "steps": steps, "status": "oom"}

@@ -261,6 +261,25 @@ def test_house_split_cli_and_vocab(native, tmp_path):
         loop.train(CFG, native, other, iterations=1, **KW)
 
 
+def test_scan_unroll_is_not_part_of_a_checkpoint(runs, tmp_path):
+    """``scan_unroll`` only changes how the scan compiles: a checkpoint saved with one value
+    passes the resume check (``precision=True``) with another, and its config reads back with
+    the current default, while a real architecture change is still refused."""
+    src = os.path.join(runs["full_dir"], "checkpoints", "ckpt_00000004")
+    saved = json.load(open(os.path.join(src, "config.json")))
+    saved["navigator"]["scan_unroll"] = 8
+    ncfg = runs["full"]["config"]
+    assert ncfg.scan_unroll != 8
+    loop.check_checkpoint(saved, ncfg, None, "s", precision=True)
+    loop.check_checkpoint(saved, dataclasses.replace(ncfg, scan_unroll=3), None, "s")
+    with pytest.raises(checkpoint.CheckpointError, match="lxrt_layers"):
+        loop.check_checkpoint(saved, dataclasses.replace(ncfg, lxrt_layers=ncfg.lxrt_layers + 1), None, "s")
+    run = tmp_path / "unrolled"
+    path = checkpoint.save(str(run / "checkpoints"), 4, runs["full"]["params"], runs["full"]["opt_state"],
+                           saved, {"iteration": 4})
+    assert loop.checkpoint_navigator_config(path) == ncfg
+
+
 def test_old_checkpoint_without_memory_fields(runs, tmp_path):
     """A checkpoint written before NavigatorConfig had memory / memory_cfg (or compute_dtype)
     loads as memory='none'; a memory navigator is still refused against it."""

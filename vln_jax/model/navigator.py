@@ -65,6 +65,10 @@ COMPUTE_DTYPES: tuple[str, ...] = ("float32", "bfloat16")
 MEMORY_KINDS: tuple[str, ...] = ("none", "short_long", "topological", "combined")
 
 
+# NavigatorConfig.scan_unroll = 0 resolves to this per JAX backend (others: 1)
+AUTO_SCAN_UNROLL: dict[str, int] = {"gpu": 8, "cpu": 1}
+
+
 @dataclass(frozen=True)
 class NavigatorConfig:
     SECTION: typing.ClassVar[str] = "navigator"
@@ -77,13 +81,16 @@ class NavigatorConfig:
     memory: str = "none"  # one of MEMORY_KINDS: none | short_long | topological | combined
     memory_cfg: MemoryConfig = dataclasses.field(default_factory=MemoryConfig)
     # recurrent steps per loop iteration of the teacher-forced scan (``lax.scan(unroll=...)``):
-    # the same function; larger values compile longer and may run faster on a GPU, where each
-    # of the T steps is a handful of small kernels (a speed knob, measured by bench.navigator)
-    scan_unroll: int = 1
+    # the same function, only compiled differently; 0 = auto (:data:`AUTO_SCAN_UNROLL`: 8 on a
+    # GPU, where each of the T steps is a handful of small kernels and unrolling 8 made the
+    # paper-preset train step 9% faster at batch 36 on an H200, session 31; 1 on CPU, where it
+    # only lengthens the compile). Not part of a checkpoint's identity: a run trained with one
+    # value resumes / evaluates with any other (``loop.check_checkpoint``).
+    scan_unroll: int = 0
 
     def __post_init__(self) -> None:
         _check_int(self, "lxrt_layers", 1, 24)
-        _check_int(self, "scan_unroll", 1, 1024)
+        _check_int(self, "scan_unroll", 0, 1024)
         _check_int(self, "num_actions", 3, 4)
         _check_float(self, "visual_dropout", 0.0, 0.9)
         _check_choice(self, "compute_dtype", COMPUTE_DTYPES)
@@ -234,10 +241,18 @@ def apply(params: Params, ids: jax.Array, mask: jax.Array, rgb: jax.Array, depth
     vis = visual_tokens(params, rgb, depth, cfg, deterministic=deterministic, key=key)  # [T, H]
     if cfg.memory != "none":
         return recur(params, lang, mask, vis, cfg, bank=bank, return_attention=return_attention)
-    out = scan_steps(params, lang, mask, vis, unroll=cfg.scan_unroll)
+    out = scan_steps(params, lang, mask, vis, unroll=resolved_scan_unroll(cfg))
     if not return_attention:
         out = out._replace(lang_attention=None, visual_attention=None)
     return out
+
+
+def resolved_scan_unroll(cfg: NavigatorConfig, backend: str | None = None) -> int:
+    """The ``lax.scan`` unroll of the teacher-forced recurrence: ``cfg.scan_unroll``, or for 0
+    (auto) :data:`AUTO_SCAN_UNROLL` of ``backend`` (default: JAX's default backend)."""
+    if cfg.scan_unroll:
+        return cfg.scan_unroll
+    return AUTO_SCAN_UNROLL.get(backend or jax.default_backend(), 1)
 
 
 def scan_steps(params: Params, lang: jax.Array, lang_mask: jax.Array, vis: jax.Array, *,
@@ -335,7 +350,7 @@ def recur(params: Params, lang: jax.Array, mask: jax.Array, vis: jax.Array, cfg:
         return carry, (logits, carry.state, w)
 
     _, (logits, states, (w_lang, w_vis)) = jax.lax.scan(body, init_carry(lang, cfg), vis,
-                                                        unroll=cfg.scan_unroll)
+                                                        unroll=resolved_scan_unroll(cfg))
     if not return_attention:
         w_lang = w_vis = None
     return Outputs(logits, states, w_lang, w_vis)

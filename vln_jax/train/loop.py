@@ -228,6 +228,16 @@ def with_added_defaults(nav: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+# navigator fields that only change how a step is compiled, never what it computes: a
+# checkpoint trained with one value loads, resumes and evaluates with any other
+COMPILE_ONLY_NAVIGATOR_FIELDS: tuple[str, ...] = ("scan_unroll",)
+
+
+def _without_compile_only(d: dict[str, Any]) -> dict[str, Any]:
+    nav = {k: v for k, v in d.get("navigator", {}).items() if k not in COMPILE_ONLY_NAVIGATOR_FIELDS}
+    return {**d, "navigator": nav}
+
+
 def _arch(d: dict[str, Any]) -> dict[str, Any]:
     """The navigator section without its compute dtype (precision is not architecture)."""
     nav = dict(d.get("navigator", {}))
@@ -246,10 +256,10 @@ def check_checkpoint(saved: dict[str, Any], cfg: NavigatorConfig, vocab: dict[st
     """Refuse a checkpoint of another navigator config (e.g. another preset) or another vocab.
 
     ``precision=True`` also compares ``compute_dtype`` (a resumed run must match exactly)."""
-    current = {"navigator": dataclasses.asdict(cfg)}
+    current = _without_compile_only({"navigator": dataclasses.asdict(cfg)})
     if "navigator" not in saved:
         raise checkpoint.CheckpointError(f"{path}: its config has no 'navigator' section")
-    saved = {**saved, "navigator": with_added_defaults(saved["navigator"])}
+    saved = _without_compile_only({**saved, "navigator": with_added_defaults(saved["navigator"])})
     try:
         if precision:
             checkpoint.check_config(saved, current, keys=("navigator",))
@@ -328,11 +338,13 @@ def check_resume(saved: dict[str, Any], current: dict[str, Any], path: str) -> N
 
 def checkpoint_navigator_config(path: str) -> NavigatorConfig:
     """The NavigatorConfig the checkpoint folder ``path`` was trained with (including the depth
-    normalisation of a native-data run; fields newer than the checkpoint get their defaults)."""
+    normalisation of a native-data run; fields newer than the checkpoint and the compile-only
+    ones, :data:`COMPILE_ONLY_NAVIGATOR_FIELDS`, get their defaults)."""
     saved = _read_ckpt_config(path)
     if "navigator" not in saved:
         raise checkpoint.CheckpointError(f"{path}: its config has no 'navigator' section")
-    return from_dict(NavigatorConfig, with_added_defaults(saved["navigator"]))
+    nav = _without_compile_only({"navigator": with_added_defaults(saved["navigator"])})["navigator"]
+    return from_dict(NavigatorConfig, nav)
 
 
 def checkpoint_lr(path: str) -> float:
