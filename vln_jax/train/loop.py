@@ -233,9 +233,9 @@ def with_added_defaults(nav: dict[str, Any]) -> dict[str, Any]:
 COMPILE_ONLY_NAVIGATOR_FIELDS: tuple[str, ...] = ("scan_unroll",)
 
 
-def _without_compile_only(d: dict[str, Any]) -> dict[str, Any]:
-    nav = {k: v for k, v in d.get("navigator", {}).items() if k not in COMPILE_ONLY_NAVIGATOR_FIELDS}
-    return {**d, "navigator": nav}
+def _without_compile_only(nav: dict[str, Any]) -> dict[str, Any]:
+    """A ``navigator`` config section without :data:`COMPILE_ONLY_NAVIGATOR_FIELDS`."""
+    return {k: v for k, v in nav.items() if k not in COMPILE_ONLY_NAVIGATOR_FIELDS}
 
 
 def _arch(d: dict[str, Any]) -> dict[str, Any]:
@@ -256,10 +256,10 @@ def check_checkpoint(saved: dict[str, Any], cfg: NavigatorConfig, vocab: dict[st
     """Refuse a checkpoint of another navigator config (e.g. another preset) or another vocab.
 
     ``precision=True`` also compares ``compute_dtype`` (a resumed run must match exactly)."""
-    current = _without_compile_only({"navigator": dataclasses.asdict(cfg)})
+    current = {"navigator": _without_compile_only(dataclasses.asdict(cfg))}
     if "navigator" not in saved:
         raise checkpoint.CheckpointError(f"{path}: its config has no 'navigator' section")
-    saved = _without_compile_only({**saved, "navigator": with_added_defaults(saved["navigator"])})
+    saved = {**saved, "navigator": _without_compile_only(with_added_defaults(saved["navigator"]))}
     try:
         if precision:
             checkpoint.check_config(saved, current, keys=("navigator",))
@@ -343,8 +343,7 @@ def checkpoint_navigator_config(path: str) -> NavigatorConfig:
     saved = _read_ckpt_config(path)
     if "navigator" not in saved:
         raise checkpoint.CheckpointError(f"{path}: its config has no 'navigator' section")
-    nav = _without_compile_only({"navigator": with_added_defaults(saved["navigator"])})["navigator"]
-    return from_dict(NavigatorConfig, nav)
+    return from_dict(NavigatorConfig, _without_compile_only(with_added_defaults(saved["navigator"])))
 
 
 def checkpoint_lr(path: str) -> float:
