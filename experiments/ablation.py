@@ -36,6 +36,16 @@ A ``dagger`` row needs the ``baseline`` row's checkpoint (it is trained first ev
 rebuilds them from the reports already there; several DIRs from separate runs merge with
 ``--merge DIR ...``) and ``DIR/config.json``; every training run's log.jsonl, plots and config are copied to
 ``DIR/runs/``. Datasets and checkpoints go under ``--work`` (default ``DIR/work``).
+
+``--adopt FILE.json`` uses teacher-forced runs trained elsewhere (e.g. on a CPU machine, so a
+GPU session spends its time on DAgger and evaluation only) as their ``.train`` steps:
+``[{"step": "r2r.baseline.train", "run": DIR, "seconds": S, "where": "2-core CPU"}, ...]``.
+When the step comes up, DIR must be a finished ``train_navigator`` run with the step's flags
+(its ``config.json``: the --data dataset's hash, preset, memory, iterations, batch size, length
+buckets, lr, matmul precision; its ``log.jsonl`` reaching the last iteration) and a verified
+``checkpoints/best``, whose optimizer state may have been left out (evaluation and DAgger
+``--init`` read params only); it is copied to the step's run folder and the step's marker records
+S and ``where``, which the table shows as that row's training cost.
 """
 
 from __future__ import annotations
@@ -129,6 +139,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--dry-run", action="store_true", help="print the steps, run nothing")
     ap.add_argument("--table-only", action="store_true", help="rebuild the table from the reports in OUT")
     ap.add_argument("--merge", nargs="*", default=[], help="other ablation OUT folders to merge into the table")
+    ap.add_argument("--adopt", default="", metavar="FILE.json",
+                    help="teacher-forced runs trained elsewhere to use as their .train steps (see above)")
     ap.add_argument("overrides", nargs="*", help="generate_dataset config overrides (after --)")
     args = ap.parse_args(argv)
     args.tasks = _csv(args.tasks, TASKS, "--tasks")
@@ -199,17 +211,35 @@ def tf_run(args: argparse.Namespace, task: str, row: str) -> str:
     return os.path.join(args.work, f"{task}.{ROW_SPECS[row].tf_of or row}.tf")
 
 
+def _done_marker(step: Step, out: str, log) -> dict | None:  # noqa: ANN001
+    """The step's marker when it is done (with the same flags), else None."""
+    marker = os.path.join(out, "steps", f"{step.name}.json")
+    if not os.path.exists(marker):
+        return None
+    done = json.load(open(marker))
+    if done["argv"] != list(step.argv):
+        raise RuntimeError(f"step {step.name} was done with other flags ({marker}: "
+                           f"{' '.join(done['argv'])}); use another --out, or delete the marker and the "
+                           f"step's outputs to redo it")
+    log(f"{step.name}: done ({done['seconds']:.0f} s), skipped")
+    return done
+
+
+def _keep_run_files(run_dir: str, out: str) -> None:
+    """Copy a run folder's logs / plots / config to ``out/runs/<its name>`` (the checkpoints stay)."""
+    dst = os.path.join(out, "runs", os.path.basename(os.path.normpath(run_dir)))
+    os.makedirs(dst, exist_ok=True)
+    for f in KEPT_FILES:
+        if os.path.exists(os.path.join(run_dir, f)):
+            shutil.copy(os.path.join(run_dir, f), dst)
+
+
 def run_step(step: Step, out: str, log=print) -> dict:  # noqa: ANN001
     """Run one step unless its marker says it is done; returns the marker."""
-    marker = os.path.join(out, "steps", f"{step.name}.json")
-    if os.path.exists(marker):
-        done = json.load(open(marker))
-        if done["argv"] != list(step.argv):
-            raise RuntimeError(f"step {step.name} was done with other flags ({marker}: "
-                               f"{' '.join(done['argv'])}); use another --out, or delete the marker and the "
-                               f"step's outputs to redo it")
-        log(f"{step.name}: done ({done['seconds']:.0f} s), skipped")
+    done = _done_marker(step, out, log)
+    if done is not None:
         return done
+    marker = os.path.join(out, "steps", f"{step.name}.json")
     started = os.path.join(out, "steps", f"{step.name}.started.json")
     if step.clear and os.path.isdir(step.clear) and _started_argv(started) != list(step.argv):
         shutil.rmtree(step.clear)  # a partial run with other flags: start it again
@@ -225,14 +255,107 @@ def run_step(step: Step, out: str, log=print) -> dict:  # noqa: ANN001
     if rc != 0:
         raise RuntimeError(f"step {step.name} failed (rc={rc}); its log: {logp}")
     if step.keep:  # the checkpoints stay in --work; the small files travel with OUT
-        dst = os.path.join(out, "runs", os.path.basename(os.path.normpath(step.keep)))
-        os.makedirs(dst, exist_ok=True)
-        for f in KEPT_FILES:
-            if os.path.exists(os.path.join(step.keep, f)):
-                shutil.copy(os.path.join(step.keep, f), dst)
+        _keep_run_files(step.keep, out)
     done = {"name": step.name, "rc": rc, "seconds": sec, "argv": list(step.argv)}
     _write_json(marker, done)
     os.remove(started)
+    return done
+
+
+ADOPT_FIELDS = {"step": str, "run": str, "seconds": (int, float), "where": str}
+
+
+def read_adopt(path: str, steps: list[Step]) -> dict[str, dict]:
+    """``{step name: entry}`` from an ``--adopt`` file; SystemExit naming the entry and field
+    when it is malformed or names a step that is not a ``.train`` step of this run."""
+    def bad(msg: str) -> SystemExit:
+        return SystemExit(f"error: --adopt {path}: {msg}")
+
+    try:
+        with open(path) as f:
+            entries = json.load(f)
+    except (OSError, ValueError) as e:
+        raise bad(f"cannot be read as JSON ({e})") from None
+    if not isinstance(entries, list):
+        raise bad("must be a JSON list of {" + ", ".join(ADOPT_FIELDS) + "} objects")
+    trains = [s.name for s in steps if s.name.endswith(".train")]
+    out: dict[str, dict] = {}
+    for i, e in enumerate(entries):
+        for k, typ in ADOPT_FIELDS.items():
+            if not isinstance(e, dict) or not isinstance(e.get(k), typ) or isinstance(e.get(k), bool):
+                raise bad(f"entry {i}: field {k!r} must be a {getattr(typ, '__name__', 'number')}")
+        if e["step"] not in trains:
+            raise bad(f"entry {i}: step {e['step']!r} is not a teacher-forced step of this run ({trains})")
+        if not e["seconds"] > 0:
+            raise bad(f"entry {i}: field 'seconds' = {e['seconds']}: must be > 0 (the run's wall time)")
+        if e["step"] in out:
+            raise bad(f"entry {i}: step {e['step']!r} is listed twice")
+        out[e["step"]] = e
+    return out
+
+
+def _flag(step: Step, name: str, default: str | None = None) -> str | None:
+    a = step.argv
+    return a[a.index(name) + 1] if name in a else default
+
+
+def adoption_mismatches(step: Step, run: str) -> list[str]:
+    """What differs between the finished run folder ``run`` and the teacher-forced ``step``
+    (empty when ``run`` is that step's run, trained elsewhere); a missing or damaged
+    ``checkpoints/best`` is one of them."""
+    from vln_jax.model.navigator import preset as nav_preset
+    from vln_jax.train import checkpoint as ck
+    from vln_jax.train.config import default_lr
+
+    try:
+        ck.verify(os.path.join(run, "checkpoints", "best"), opt_state=False)
+        with open(os.path.join(run, "config.json")) as f:
+            cfg = json.load(f)
+        with open(os.path.join(_flag(step, "--data"), "manifest.json")) as f:
+            want_hash = json.load(f)["dataset_hash"]
+        with open(os.path.join(run, "log.jsonl")) as f:
+            iters = [r["iter"] for r in map(json.loads, f) if r.get("kind") == "train"]
+    except (OSError, ValueError, KeyError, ck.CheckpointError) as e:
+        return [f"not a finished train_navigator run ({e})"]
+    tr, nav, preset = cfg.get("train", {}), cfg.get("navigator", {}), _flag(step, "--preset")
+    ref = nav_preset(preset)
+    lr = float(_flag(step, "--lr") or default_lr(preset))
+    checks = [("train.dataset_hash (the --data dataset)", tr.get("dataset_hash"), want_hash),
+              ("train.iterations", tr.get("iterations"), int(_flag(step, "--iterations"))),
+              ("last logged iteration", max(iters, default=0), int(_flag(step, "--iterations"))),
+              ("train.batch_size", tr.get("batch_size"), int(_flag(step, "--batch-size"))),
+              ("train.t_buckets", tr.get("t_buckets", 1), int(_flag(step, "--t-buckets"))),
+              ("train.matmul_precision", tr.get("matmul_precision"), _flag(step, "--matmul-precision")),
+              ("navigator.memory", nav.get("memory"), _flag(step, "--memory")),
+              (f"navigator sizes (--preset {preset})",
+               [nav.get("language", {}).get(k) for k in ("hidden_size", "num_layers")]
+               + [nav.get("lxrt_layers"), nav.get("vision", {}).get("image_height")],
+               [ref.language.hidden_size, ref.language.num_layers, ref.lxrt_layers, ref.vision.image_height])]
+    out = [f"{what}: {have!r}, the step wants {want!r}" for what, have, want in checks if have != want]
+    have_lr = cfg.get("optim", {}).get("lr")
+    if have_lr is None or abs(have_lr - lr) > 1e-12 * max(1.0, lr):
+        out.append(f"optim.lr: {have_lr!r}, the step wants {lr!r}")
+    return out
+
+
+def adopt_step(step: Step, entry: dict, out: str, log=print) -> dict:  # noqa: ANN001
+    """Use ``entry['run']`` (trained elsewhere) as the teacher-forced ``step``; returns its marker."""
+    done = _done_marker(step, out, log)
+    if done is not None:
+        return done
+    run, dst = entry["run"], step.keep
+    diff = adoption_mismatches(step, run)
+    if diff:
+        raise RuntimeError(f"--adopt {step.name}: {run} is not this step's run: " + "; ".join(diff))
+    if os.path.realpath(run) != os.path.realpath(dst):
+        if os.path.exists(dst):
+            raise RuntimeError(f"--adopt {step.name}: {dst} exists already; remove it or drop the entry")
+        shutil.copytree(run, dst)
+    _keep_run_files(dst, out)
+    done = {"name": step.name, "rc": 0, "seconds": float(entry["seconds"]), "argv": list(step.argv),
+            "adopted": {"run": os.path.abspath(run), "where": entry["where"]}}
+    _write_json(os.path.join(out, "steps", f"{step.name}.json"), done)
+    log(f"{step.name}: adopted {run} (trained on {entry['where']}, {entry['seconds']:.0f} s)")
     return done
 
 
@@ -298,16 +421,21 @@ def main(argv: list[str] | None = None) -> int:
 
     if not args.table_only:
         steps = plan(args)
+        adopted = read_adopt(args.adopt, steps) if args.adopt else {}
         if args.dry_run:
             for s in steps:
-                print(s.name, "python -m", " ".join(s.argv))
+                how = f"adopt {adopted[s.name]['run']}" if s.name in adopted else "python -m " + " ".join(s.argv)
+                print(s.name, how)
             return 0
         os.makedirs(args.out, exist_ok=True)
         with open(os.path.join(args.out, "config.json"), "w") as f:
             json.dump({k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()}, f, indent=1)
         try:
             for s in steps:
-                run_step(s, args.out)
+                if s.name in adopted:
+                    adopt_step(s, adopted[s.name], args.out)
+                else:
+                    run_step(s, args.out)
                 if s.name.endswith(".train") and not args.allow_collapsed:
                     refuse_collapsed(s)
         except RuntimeError as e:

@@ -129,7 +129,7 @@ def build(args: argparse.Namespace, dcfg, log=print):  # noqa: ANN001, ANN201
         shard_data.check_num_actions(ncfg.num_actions, ds)
         params, _ = loop.load_navigator(args.init, ncfg, ds.vocab_path)
         # what --init held (a resumed run must continue from the same start, not just the same path)
-        init_sha = checkpoint.verify(args.init)["files"][checkpoint.PARAMS_FILE]["sha256"]
+        init_sha = checkpoint.verify(args.init, opt_state=False)["files"][checkpoint.PARAMS_FILE]["sha256"]
         lr = loop.checkpoint_lr(args.init) if args.lr is None else args.lr
     else:
         lr = default_lr(args.preset) if args.lr is None else args.lr

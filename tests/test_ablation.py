@@ -117,6 +117,84 @@ def test_step_runs_once_then_is_skipped_and_failures_leave_no_marker(tmp_path):
     assert not stale.exists()
 
 
+def fake_cpu_run(run, step, *, memory=None, iterations=None, drop_opt_state=True):
+    """A finished teacher-forced run folder as train_navigator leaves it (tiny params), with the
+    step's flags in its config.json, for --adopt."""
+    import numpy as np
+
+    from vln_jax.model.navigator import preset
+    from vln_jax.train import checkpoint as ck
+
+    ref = preset(flag(step, "--preset"))
+    its = int(flag(step, "--iterations")) if iterations is None else iterations
+    best = ck.save(os.path.join(run, "checkpoints"), its, {"w": np.ones(3, np.float32)},
+                   {"m": np.zeros(3, np.float32)}, {}, tag="best")
+    if drop_opt_state:  # what a carry of an evaluation-only copy holds
+        os.remove(os.path.join(best, ck.OPT_FILE))
+    nav = {"memory": memory or flag(step, "--memory"), "lxrt_layers": ref.lxrt_layers,
+           "language": {"hidden_size": ref.language.hidden_size, "num_layers": ref.language.num_layers},
+           "vision": {"image_height": ref.vision.image_height}}
+    train = {"dataset_hash": "d" * 64, "iterations": its, "batch_size": int(flag(step, "--batch-size")),
+             "t_buckets": int(flag(step, "--t-buckets")), "matmul_precision": "tensorfloat32"}
+    with open(os.path.join(run, "config.json"), "w") as f:
+        json.dump({"navigator": nav, "train": train, "optim": {"lr": 3e-4}}, f)
+    with open(os.path.join(run, "log.jsonl"), "w") as f:
+        for i in (1, its):
+            f.write(json.dumps({"kind": "train", "iter": i, "samples_per_s": 2.5}) + "\n")
+    data = flag(step, "--data")
+    os.makedirs(data, exist_ok=True)
+    with open(os.path.join(data, "manifest.json"), "w") as f:
+        json.dump({"dataset_hash": "d" * 64}, f)
+
+
+def test_adopt_a_run_trained_elsewhere(tmp_path):
+    """--adopt: a teacher-forced run made on another machine (its optimizer state left out)
+    becomes the step when its flags match, is copied to the step's run folder, and its cost and
+    machine reach the marker and the table; a run of other flags or a bad entry is refused with
+    what differs."""
+    out = str(tmp_path / "o")
+    argv = ["--out", out, "--tasks", "r2r", "--rows", "baseline,short_long", "--matmul-precision",
+            "tensorfloat32", "--t-buckets", "3"]
+    st = steps_of(argv)
+    base, sl = st["r2r.baseline.train"], st["r2r.short_long.train"]
+    fake_cpu_run(str(tmp_path / "cpu_base"), base)
+    fake_cpu_run(str(tmp_path / "cpu_sl"), sl, memory="none")  # the wrong memory
+    assert A.adoption_mismatches(base, str(tmp_path / "cpu_base")) == []
+    spec = tmp_path / "adopt.json"
+    entries = [{"step": "r2r.baseline.train", "run": str(tmp_path / "cpu_base"), "seconds": 4344.0,
+                "where": "2-core CPU"},
+               {"step": "r2r.short_long.train", "run": str(tmp_path / "cpu_sl"), "seconds": 3744,
+                "where": "2-core CPU"}]
+    spec.write_text(json.dumps(entries))
+    adopted = A.read_adopt(str(spec), list(st.values()))
+    logs = []
+    done = A.adopt_step(base, adopted["r2r.baseline.train"], out, logs.append)
+    assert done["seconds"] == 4344.0 and done["adopted"]["where"] == "2-core CPU"
+    assert done["argv"] == list(base.argv) and "adopted" in logs[-1]
+    assert os.path.isfile(os.path.join(base.keep, "checkpoints", "best", "params.safetensors"))
+    assert os.path.exists(os.path.join(out, "runs", "r2r.baseline.tf", "log.jsonl"))
+    assert A.adopt_step(base, adopted["r2r.baseline.train"], out, logs.append) == done  # done: skipped
+    with pytest.raises(RuntimeError, match=r"navigator.memory: 'none', the step wants 'short_long'"):
+        A.adopt_step(sl, adopted["r2r.short_long.train"], out, logs.append)
+    assert not os.path.exists(os.path.join(out, "steps", "r2r.short_long.train.json"))
+    fake_cpu_run(str(tmp_path / "short"), sl, iterations=100)
+    assert any(m.startswith("train.iterations: 100") for m in A.adoption_mismatches(sl, str(tmp_path / "short")))
+    os.remove(os.path.join(tmp_path / "short", "checkpoints", "best", "params.safetensors"))
+    assert "params.safetensors: missing" in A.adoption_mismatches(sl, str(tmp_path / "short"))[0]
+    # the table names the machine the training ran on
+    fake_report(out, "r2r", "baseline", {"success": 0.2, "spl": 0.1})
+    assert "ran on another machine (`--adopt`) for baseline (2-core CPU)" in "\n".join(
+        T.task_tables(T.collect([out]), "r2r"))
+    # malformed entries name the entry and field
+    for bad_entries, msg in (([{**entries[0], "seconds": "long"}], "entry 0: field 'seconds'"),
+                             ([{**entries[0], "step": "r2r.baseline.eval"}], "not a teacher-forced step"),
+                             ([entries[0], entries[0]], "listed twice"),
+                             ({"step": 1}, "must be a JSON list")):
+        spec.write_text(json.dumps(bad_entries))
+        with pytest.raises(SystemExit, match=msg):
+            A.read_adopt(str(spec), list(st.values()))
+
+
 def fake_report(root, task, row, overall, lh=False, hash_="h" * 64, by_len=None):
     d = os.path.join(root, "eval", f"{task}.{row}")
     os.makedirs(d, exist_ok=True)

@@ -141,6 +141,26 @@ def test_missing_file(tmp_path):
         ckpt.load(path, params, opt)
 
 
+def test_params_only_copy_loads_for_inference_but_not_for_resume(tmp_path):
+    """A checkpoint copied without its optimizer state (a third of the bytes) evaluates or seeds
+    a DAgger run (``load_params``) but cannot resume training; damage to what inference reads is
+    still an error naming the file."""
+    params, opt = _params(), _opt(_params())
+    path = ckpt.save(str(tmp_path), 5, params, opt, _config(), {"batch_index": 3})
+    os.remove(os.path.join(path, "opt_state.safetensors"))
+    p2, cfg2, extra = ckpt.load_params(path, params)
+    _assert_bit_exact(params, p2)
+    assert cfg2 == json.loads(json.dumps(_config())) and extra["batch_index"] == 3
+    assert ckpt.verify(path, opt_state=False)["step"] == 5
+    with pytest.raises(CheckpointError, match=r"opt_state\.safetensors: missing"):
+        ckpt.load(path, params, opt)
+    assert ckpt.latest(str(tmp_path)) is None  # not a resumable checkpoint
+    with open(os.path.join(path, "params.safetensors"), "r+b") as f:
+        f.truncate(100)
+    with pytest.raises(CheckpointError, match=r"params\.safetensors: 100 bytes"):
+        ckpt.load_params(path, params)
+
+
 def test_latest_ignores_temp_and_manifestless(tmp_path):
     d = str(tmp_path)
     params, opt = _params(), _opt(_params())

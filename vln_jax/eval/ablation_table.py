@@ -79,14 +79,15 @@ def collect(folders: list[str]) -> dict[tuple[str, str], dict[str, Any]]:
             task, row = name.split(".", 1)
             res = _load(p)
             steps = os.path.join(d, "steps")
-            secs = {}
+            marks = {}
             for stage in ("train", "dagger", "eval"):
                 m = os.path.join(steps, f"{task}.{row}.{stage}.json")
-                secs[stage] = _load(m)["seconds"] if os.path.exists(m) else None
+                marks[stage] = _load(m) if os.path.exists(m) else {}
             tf_row = "baseline" if row == "dagger" else row
-            if secs["train"] is None and row == "dagger":
+            if not marks["train"] and row == "dagger":
                 m = os.path.join(steps, f"{task}.baseline.train.json")
-                secs["train"] = _load(m)["seconds"] if os.path.exists(m) else None
+                marks["train"] = _load(m) if os.path.exists(m) else {}
+            secs = {k: v.get("seconds") for k, v in marks.items()}
             t = res.get("timing", {})
             peak = t.get("peak_device_bytes")
             carry = t.get("carry_bytes")
@@ -100,6 +101,7 @@ def collect(folders: list[str]) -> dict[tuple[str, str], dict[str, Any]]:
                 "cost": {"train_samples_per_s": train_samples_per_s(
                             os.path.join(d, "runs", f"{task}.{tf_row}.tf", "log.jsonl")),
                          "train_s": secs["train"], "dagger_s": secs["dagger"],
+                         "train_where": marks["train"].get("adopted", {}).get("where"),
                          "eval_episodes_per_s": t.get("episodes_per_s"),
                          "eval_peak_gib": None if peak is None else peak / 2**30,
                          "carry_kib": None if carry is None else carry / 1024},
@@ -143,6 +145,10 @@ def task_tables(entries: dict[tuple[str, str], dict[str, Any]], task: str) -> li
         body.append([ROW_LABEL[e["row"]], e["episodes"], *[o.get(k) for _, k in metrics], d_sr,
                      acc, tf.get("majority_accuracy"), *[e["cost"][k] for _, k in COST]])
     lines += markdown_table(header, body, _fmt)
+    elsewhere = [f"{e['row']} ({e['cost']['train_where']})" for e in rows if e["cost"].get("train_where")]
+    if elsewhere:
+        lines += ["", f"Teacher-forced training ran on another machine (`--adopt`) for {', '.join(elsewhere)}: "
+                  f"their train s is that machine's wall time, and train samples/s its rate.", ""]
     if collapsed:
         lines += ["", f"**Warning: the teacher-forced run of {', '.join(collapsed)} collapsed onto one "
                   f"action** (validation predictions >= 98% one action): those rows show what that "

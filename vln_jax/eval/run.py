@@ -157,7 +157,7 @@ def read_checkpoint_config(ckpt: str) -> tuple[dict[str, Any], list[dict[str, An
     from vln_jax.train import checkpoint as ck
 
     try:
-        ck.verify(ckpt)
+        ck.verify(ckpt, opt_state=False)  # evaluation reads params + config only
     except ck.CheckpointError as e:
         raise EvalError(f"--checkpoint {ckpt}: {e}") from None
     with open(os.path.join(ckpt, ck.CONFIG_FILE)) as f:
@@ -592,7 +592,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
     if ckpt is not None:
         from vln_jax.train import checkpoint as ckm
 
-        step = int(ckm.verify(ckpt)["step"])
+        step = int(ckm.verify(ckpt, opt_state=False)["step"])
     full_cfg = {
         "eval": json.loads(C.to_json(ecfg)), "dataset": manifest.config, "nav": json.loads(C.to_json(nav_cfg)),
         "mounts": list(mounts), "decisions": n_dec, "success_distance": d_s,

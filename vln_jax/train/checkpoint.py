@@ -17,6 +17,7 @@ Usage::
     save(run_dir, step, params, opt_state, cfg, extra={"rng": key, "batch_index": i})
     path = latest(run_dir)                      # newest complete, verified step checkpoint
     params, opt_state, cfg_dict, extra = load(path, params, opt_state)   # templates
+    params, cfg_dict, extra = load_params(path, params)   # inference: no optimizer state needed
     check_config(cfg_dict, to_dict(cfg))        # refuse a checkpoint of another preset
 
 Atomicity: everything is written (and fsynced) into ``dir/.tmp-<name>-<random>/``, the
@@ -359,18 +360,20 @@ def _verify_file(path: str, fname: str, entry: dict[str, Any]) -> str:
     return fpath
 
 
-def _verify_files(path: str, manifest: dict[str, Any]) -> None:
-    for fname in (PARAMS_FILE, OPT_FILE, CONFIG_FILE):
+def _verify_files(path: str, manifest: dict[str, Any], fnames: tuple[str, ...]) -> None:
+    for fname in fnames:
         entry = manifest["files"].get(fname)
         if entry is None:
             raise CheckpointError(f"{path}: {MANIFEST_FILE} does not list {fname}")
         _verify_file(path, fname, entry)
 
 
-def verify(path: str) -> dict[str, Any]:
-    """Check the manifest and every file's size and sha256; return the manifest."""
+def verify(path: str, *, opt_state: bool = True) -> dict[str, Any]:
+    """Check the manifest and every file's size and sha256; return the manifest.
+    ``opt_state=False``: the optimizer state is not checked and may be absent (inference, see
+    :func:`load_params`)."""
     manifest = _read_manifest(path)
-    _verify_files(path, manifest)
+    _verify_files(path, manifest, (PARAMS_FILE, OPT_FILE, CONFIG_FILE) if opt_state else (PARAMS_FILE, CONFIG_FILE))
     return manifest
 
 
@@ -474,12 +477,26 @@ def load(
     manifest = verify(path)
     params = _decode_tree(path, PARAMS_FILE, params_template, manifest)
     opt_state = _decode_tree(path, OPT_FILE, opt_template, manifest)
+    return params, opt_state, _read_config(path), manifest["extra"]
+
+
+def load_params(path: str, params_template: PyTree) -> tuple[PyTree, dict[str, Any], dict[str, Any]]:
+    """``(params, config_dict, extra)`` for inference: like :func:`load`, but the optimizer state
+    is neither read nor required, so a checkpoint folder copied without ``opt_state.safetensors``
+    (a third of the size of one with it; enough to evaluate or to ``--init`` a DAgger run, not to
+    resume training) loads. The manifest, ``params.safetensors`` and ``config.json`` are checked
+    as in :func:`load`. Raises :class:`CheckpointError`."""
+    manifest = verify(path, opt_state=False)
+    params = _decode_tree(path, PARAMS_FILE, params_template, manifest)
+    return params, _read_config(path), manifest["extra"]
+
+
+def _read_config(path: str) -> dict[str, Any]:
     try:
         with open(os.path.join(path, CONFIG_FILE), "rb") as f:
-            config = json.loads(f.read().decode())
+            return json.loads(f.read().decode())
     except (ValueError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{CONFIG_FILE}: not valid JSON ({e}) in {path}") from e
-    return params, opt_state, config, manifest["extra"]
 
 
 # ------------------------------------------------------------------------------- config

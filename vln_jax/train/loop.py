@@ -246,7 +246,7 @@ def _arch(d: dict[str, Any]) -> dict[str, Any]:
 
 
 def _read_ckpt_config(path: str) -> dict[str, Any]:
-    checkpoint.verify(path)
+    checkpoint.verify(path, opt_state=False)
     with open(os.path.join(path, checkpoint.CONFIG_FILE)) as f:
         return json.load(f)
 
@@ -373,10 +373,8 @@ def load_navigator(path: str, cfg: NavigatorConfig | None = None,
     if tok.vocab_size > cfg.language.vocab_size:
         raise checkpoint.CheckpointError(
             f"{vocab_path}: {tok.vocab_size} ids > language.vocab_size={cfg.language.vocab_size}")
-    key = jax.random.key(0)
-    p_t = jax.eval_shape(lambda: navigator.init(key, cfg))
-    o_t = jax.eval_shape(lambda: optim.init(navigator.init(key, cfg), OptimConfig()))
-    params, _, _, _ = checkpoint.load(path, p_t, o_t)
+    p_t = jax.eval_shape(lambda: navigator.init(jax.random.key(0), cfg))
+    params, _, _ = checkpoint.load_params(path, p_t)  # no optimizer state needed
     return params, tok
 
 
