@@ -294,9 +294,10 @@ def read_adopt(path: str, steps: list[Step]) -> dict[str, dict]:
     return out
 
 
-def _flag(step: Step, name: str, default: str | None = None) -> str | None:
+def _flag(step: Step, name: str) -> str | None:
+    """The value of ``name`` in the step's flags (None when it is not given)."""
     a = step.argv
-    return a[a.index(name) + 1] if name in a else default
+    return a[a.index(name) + 1] if name in a else None
 
 
 def adoption_mismatches(step: Step, run: str) -> list[str]:
