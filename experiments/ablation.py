@@ -349,9 +349,10 @@ def adopt_step(step: Step, entry: dict, out: str, log=print) -> dict:  # noqa: A
     if diff:
         raise RuntimeError(f"--adopt {step.name}: {run} is not this step's run: " + "; ".join(diff))
     if os.path.realpath(run) != os.path.realpath(dst):
-        if os.path.exists(dst):
-            raise RuntimeError(f"--adopt {step.name}: {dst} exists already; remove it or drop the entry")
-        shutil.copytree(run, dst)
+        if os.path.exists(dst) and adoption_mismatches(step, dst):  # e.g. a copy cut short
+            raise RuntimeError(f"--adopt {step.name}: {dst} exists and is not that run; remove it")
+        if not os.path.exists(dst):
+            shutil.copytree(run, dst)
     _keep_run_files(dst, out)
     done = {"name": step.name, "rc": 0, "seconds": float(entry["seconds"]), "argv": list(step.argv),
             "adopted": {"run": os.path.abspath(run), "where": entry["where"]}}

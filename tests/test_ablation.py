@@ -174,6 +174,8 @@ def test_adopt_a_run_trained_elsewhere(tmp_path):
     assert os.path.isfile(os.path.join(base.keep, "checkpoints", "best", "params.safetensors"))
     assert os.path.exists(os.path.join(out, "runs", "r2r.baseline.tf", "log.jsonl"))
     assert A.adopt_step(base, adopted["r2r.baseline.train"], out, logs.append) == done  # done: skipped
+    os.remove(os.path.join(out, "steps", "r2r.baseline.train.json"))  # killed after the copy:
+    assert A.adopt_step(base, adopted["r2r.baseline.train"], out, logs.append)["seconds"] == 4344.0  # reused
     with pytest.raises(RuntimeError, match=r"navigator.memory: 'none', the step wants 'short_long'"):
         A.adopt_step(sl, adopted["r2r.short_long.train"], out, logs.append)
     assert not os.path.exists(os.path.join(out, "steps", "r2r.short_long.train.json"))

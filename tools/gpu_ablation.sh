@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Issue 7's table on the GPU machine (after `source tools/gpu_env.sh`), R2R task, with the
+# committed r869 datasets as its train / eval sets and the teacher-forced rows trained elsewhere
+# (the CPU) taken through `--adopt` (NOTES.md, session 32):
+#   bash tools/gpu_ablation.sh OUT ROWS [TIMEOUT_S]
+# e.g. ROWS=baseline,short_long,topological (evaluation only), then dagger / combined (DAgger +
+# evaluation) in later calls. env: ADOPT [abl_rows/adopt.json] (carry [".whl", "abl_rows"];
+# "" trains every row here), WORK [/tmp/abl/work], RUN [/tmp/abl/out] (the ablation's --out),
+# EVAL_EPISODES [1000], EVAL_BATCH [1024], DRY [""; "1": print the steps only].
+# The table, eval reports, step markers and logs stay in RUN (a later call on the warm machine
+# resumes there) and are tarred to OUT/abl.tgz after the timeout, so a cut run still returns what
+# it finished ($OUT returns only a few files; the tarball is one).
+set -u
+OUT=${1:?usage: gpu_ablation.sh OUT ROWS [TIMEOUT_S]}
+ROWS=${2:?usage: gpu_ablation.sh OUT ROWS [TIMEOUT_S]}
+TIMEOUT_S=${3:-540}
+ADOPT=${ADOPT-abl_rows/adopt.json}
+WORK=${WORK:-/tmp/abl/work}
+RUN=${RUN:-/tmp/abl/out}
+mkdir -p "$WORK" "$OUT" "$RUN"
+[ -d "$WORK/r2r_train" ] || cp -r data/repro/r869/train_869 "$WORK/r2r_train"
+[ -d "$WORK/r2r_eval" ] || cp -r data/repro/r869/unseen_1000 "$WORK/r2r_eval"
+timeout "$TIMEOUT_S" python -m experiments.ablation --out "$RUN" --work "$WORK" --tasks r2r \
+  --rows "$ROWS" --preset small --world paper --train-episodes 869 \
+  --eval-episodes "${EVAL_EPISODES:-1000}" --train-houses 64 --eval-houses 16 \
+  --eval-batch "${EVAL_BATCH:-1024}" --matmul-precision tensorfloat32 --t-buckets 3 \
+  ${ADOPT:+--adopt "$ADOPT"} ${DRY:+--dry-run} > "$RUN/ablation.log" 2>&1
+echo "ablation rc=$?"
+tar czf "$OUT/abl.tgz" -C "$(dirname "$RUN")" "$(basename "$RUN")"
+tail -30 "$RUN/ablation.log"
