@@ -266,8 +266,9 @@ ADOPT_FIELDS = {"step": str, "run": str, "seconds": (int, float), "where": str}
 
 
 def read_adopt(path: str, steps: list[Step]) -> dict[str, dict]:
-    """``{step name: entry}`` from an ``--adopt`` file; SystemExit naming the entry and field
-    when it is malformed or names a step that is not a ``.train`` step of this run."""
+    """``{step name: entry}`` of this run's steps from an ``--adopt`` file (one file can serve
+    runs of other --rows / --tasks: entries of steps this run does not have are left out);
+    SystemExit naming the entry and field when it is malformed or names no teacher-forced step."""
     def bad(msg: str) -> SystemExit:
         return SystemExit(f"error: --adopt {path}: {msg}")
 
@@ -280,17 +281,21 @@ def read_adopt(path: str, steps: list[Step]) -> dict[str, dict]:
         raise bad("must be a JSON list of {" + ", ".join(ADOPT_FIELDS) + "} objects")
     trains = [s.name for s in steps if s.name.endswith(".train")]
     out: dict[str, dict] = {}
+    seen: set[str] = set()
     for i, e in enumerate(entries):
         for k, typ in ADOPT_FIELDS.items():
             if not isinstance(e, dict) or not isinstance(e.get(k), typ) or isinstance(e.get(k), bool):
                 raise bad(f"entry {i}: field {k!r} must be a {getattr(typ, '__name__', 'number')}")
-        if e["step"] not in trains:
-            raise bad(f"entry {i}: step {e['step']!r} is not a teacher-forced step of this run ({trains})")
+        if e["step"] not in {f"{t}.{r}.train" for t in TASKS for r in ROWS}:
+            raise bad(f"entry {i}: step {e['step']!r} is not a teacher-forced step (<task>.<row>.train, "
+                      f"task in {list(TASKS)}, row in {list(ROWS)})")
         if not e["seconds"] > 0:
             raise bad(f"entry {i}: field 'seconds' = {e['seconds']}: must be > 0 (the run's wall time)")
-        if e["step"] in out:
+        if e["step"] in seen:
             raise bad(f"entry {i}: step {e['step']!r} is listed twice")
-        out[e["step"]] = e
+        seen.add(e["step"])
+        if e["step"] in trains:
+            out[e["step"]] = e
     return out
 
 

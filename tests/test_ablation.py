@@ -167,6 +167,9 @@ def test_adopt_a_run_trained_elsewhere(tmp_path):
                 "where": "2-core CPU"}]
     spec.write_text(json.dumps(entries))
     adopted = A.read_adopt(str(spec), list(st.values()))
+    # one file serves runs of other --rows: a step this run lacks is left out
+    only_base = A.plan(A.parse([*argv[:5], "baseline", *argv[6:]]))
+    assert list(A.read_adopt(str(spec), only_base)) == ["r2r.baseline.train"]
     logs = []
     done = A.adopt_step(base, adopted["r2r.baseline.train"], out, logs.append)
     assert done["seconds"] == 4344.0 and done["adopted"]["where"] == "2-core CPU"
@@ -190,6 +193,7 @@ def test_adopt_a_run_trained_elsewhere(tmp_path):
     # malformed entries name the entry and field
     for bad_entries, msg in (([{**entries[0], "seconds": "long"}], "entry 0: field 'seconds'"),
                              ([{**entries[0], "step": "r2r.baseline.eval"}], "not a teacher-forced step"),
+                             ([{**entries[0], "step": "r2r.basline.train"}], "not a teacher-forced step"),
                              ([entries[0], entries[0]], "listed twice"),
                              ({"step": 1}, "must be a JSON list")):
         spec.write_text(json.dumps(bad_entries))
