@@ -72,6 +72,7 @@ def check_report(out: str, agent: str, n: int) -> dict:
         assert math.isfinite(o[k]), k
     assert set(res["summary"]["by_mount"]) == {"head"}
     assert res["timing"]["start_distance_max_error_m"] < 1e-4, "rebuilt goal fields == generation's"
+    assert res["timing"]["start_distance_mismatches"] == 0
     md = open(os.path.join(out, "results.md")).read()
     assert f"| {agent} | unseen | all | {n} |" in md
     cfg = json.load(open(os.path.join(out, "config.json")))
@@ -126,3 +127,36 @@ def test_bad_input_fails_before_any_work(data, tmp_path, capsys):
     rc, err = run(["--agent", "random", "--split", "seen", *base, "--mount", "tail"], capsys)
     assert rc == 2 and "eval.mounts" in err, err
     assert not os.path.exists(out), "a refused request wrote nothing"
+
+
+def test_start_distances_checked_before_any_rollout(data):
+    """The rebuilt goal fields give the recorded start distances (as ``nav.env.reset`` reads them);
+    a platform-sized difference (< 2 cells) is counted, a larger one is an error naming the
+    episode (run.py checks this before its first rollout)."""
+    import numpy as np
+
+    from vln_jax.eval import episodes as E
+
+    eps, errors = S.load_dataset(data, images=False)
+    assert not errors
+    geo = CFG.nav.geodesic
+    ids, mask = E.dataset_tokens(eps)
+    tab = E.tables(E.build_houses(CFG, eps), eps, CFG.field_slots, ids, mask)
+    rebuilt = np.asarray(E.start_distances(tab, geo))  # [N]
+    recorded = np.asarray([float(e.steps["geodesic"][0]) for e in eps])
+    np.testing.assert_allclose(rebuilt, recorded, atol=1e-4)
+    assert E.check_start_distances(rebuilt, eps, geo) == {"max_error_m": pytest.approx(0.0, abs=1e-4),
+                                                           "mismatched": 0}
+
+    def shifted(i: int, by: float) -> list:
+        e = eps[i]
+        geodesic = e.steps["geodesic"].copy()
+        geodesic[0] += by
+        return [*eps[:i], dataclasses.replace(e, steps={**e.steps, "geodesic": geodesic}), *eps[i + 1:]]
+
+    near = E.check_start_distances(rebuilt, shifted(1, 0.15), geo)  # 1.5 cells: another platform
+    assert near["mismatched"] == 1 and near["max_error_m"] == pytest.approx(0.15, abs=1e-4)
+    with pytest.raises(E.EvalError, match=rf"episode {eps[2].index} .*error 0\.250 m > 0\.200 m.*regenerate"):
+        E.check_start_distances(rebuilt, shifted(2, 0.25), geo)
+    with pytest.raises(E.EvalError, match=rf"episode {eps[0].index} "):
+        E.check_start_distances(rebuilt, shifted(0, float("inf")), geo)
