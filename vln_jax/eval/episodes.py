@@ -23,9 +23,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vln_jax.config import GeodesicConfig
 from vln_jax.data import generate as G
 from vln_jax.data import shards as S
-from vln_jax.config import GeodesicConfig
 from vln_jax.eval.closed_loop import EpisodeInputs
 from vln_jax.world import geodesic
 from vln_jax.world.scene import House, generate_house
