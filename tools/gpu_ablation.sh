@@ -10,6 +10,8 @@
 # The table, eval reports, step markers and logs stay in RUN (a later call on the warm machine
 # resumes there) and are tarred to OUT/abl.tgz after the timeout, so a cut run still returns what
 # it finished ($OUT returns only a few files; the tarball is one).
+# The carry is capped at 64 MiB: with four rows in abl_rows, move .whl/mujoco_studio-*.whl and
+# .whl/pyopengl-*.whl aside for the call (nothing run here imports them; NOTES.md, session 33).
 set -u
 OUT=${1:?usage: gpu_ablation.sh OUT ROWS [TIMEOUT_S]}
 ROWS=${2:?usage: gpu_ablation.sh OUT ROWS [TIMEOUT_S]}
