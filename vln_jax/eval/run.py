@@ -158,10 +158,9 @@ def read_checkpoint_config(ckpt: str) -> tuple[dict[str, Any], list[dict[str, An
 
     try:
         ck.verify(ckpt, opt_state=False)  # evaluation reads params + config only
+        cfg = ck.read_config(ckpt)
     except ck.CheckpointError as e:
         raise EvalError(f"--checkpoint {ckpt}: {e}") from None
-    with open(os.path.join(ckpt, ck.CONFIG_FILE)) as f:
-        cfg = json.load(f)
     found = [cfg]
     run_cfg = os.path.join(_run_dirs(ckpt)[1], "config.json")
     if os.path.isfile(run_cfg):
@@ -600,7 +599,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
     if ckpt is not None:
         from vln_jax.train import checkpoint as ckm
 
-        step = int(ckm.verify(ckpt, opt_state=False)["step"])
+        step = int(ckm.read_manifest(ckpt)["step"])  # its files were verified when loaded
     full_cfg = {
         "eval": json.loads(C.to_json(ecfg)), "dataset": manifest.config, "nav": json.loads(C.to_json(nav_cfg)),
         "mounts": list(mounts), "decisions": n_dec, "success_distance": d_s,

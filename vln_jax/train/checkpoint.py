@@ -318,7 +318,7 @@ def save(
 # ------------------------------------------------------------------------------- verify / scan
 
 
-def _read_manifest(path: str) -> dict[str, Any]:
+def read_manifest(path: str) -> dict[str, Any]:
     mpath = os.path.join(path, MANIFEST_FILE)
     if not os.path.isfile(mpath):
         raise CheckpointError(f"{path}: {MANIFEST_FILE} is missing (incomplete checkpoint)")
@@ -372,21 +372,21 @@ def verify(path: str, *, opt_state: bool = True) -> dict[str, Any]:
     """Check the manifest and every file's size and sha256; return the manifest.
     ``opt_state=False``: the optimizer state is not checked and may be absent (inference, see
     :func:`load_params`)."""
-    manifest = _read_manifest(path)
+    manifest = read_manifest(path)
     _verify_files(path, manifest, (PARAMS_FILE, OPT_FILE, CONFIG_FILE) if opt_state else (PARAMS_FILE, CONFIG_FILE))
     return manifest
 
 
 def attachments(path: str) -> list[str]:
     """The attachment file names the checkpoint folder ``path``'s manifest lists."""
-    return sorted(_read_manifest(path).get("attachments", {}))
+    return sorted(read_manifest(path).get("attachments", {}))
 
 
 def attachment(path: str, fname: str) -> str:
     """The path of the attachment ``fname`` of the checkpoint folder ``path``, after checking
     its size and sha256 against the manifest. Raises :class:`CheckpointError` naming the file
     when it is not listed, missing, truncated or corrupt."""
-    entry = _read_manifest(path).get("attachments", {}).get(fname)
+    entry = read_manifest(path).get("attachments", {}).get(fname)
     if entry is None:
         raise CheckpointError(f"{fname}: not an attachment of {path} (its {MANIFEST_FILE} lists "
                               f"{attachments(path) or 'none'})")
@@ -489,6 +489,13 @@ def load_params(path: str, params_template: PyTree) -> tuple[PyTree, dict[str, A
     manifest = verify(path, opt_state=False)
     params = _decode_tree(path, PARAMS_FILE, params_template, manifest)
     return params, _read_config(path), manifest["extra"]
+
+
+def read_config(path: str) -> dict[str, Any]:
+    """``config.json`` of the checkpoint folder ``path``, checked against its manifest (size and
+    sha256); neither the params nor the optimizer state are read. Raises :class:`CheckpointError`."""
+    _verify_files(path, read_manifest(path), (CONFIG_FILE,))
+    return _read_config(path)
 
 
 def _read_config(path: str) -> dict[str, Any]:

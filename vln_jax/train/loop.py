@@ -245,12 +245,6 @@ def _arch(d: dict[str, Any]) -> dict[str, Any]:
     return {"navigator": nav}
 
 
-def _read_ckpt_config(path: str) -> dict[str, Any]:
-    checkpoint.verify(path, opt_state=False)
-    with open(os.path.join(path, checkpoint.CONFIG_FILE)) as f:
-        return json.load(f)
-
-
 def check_checkpoint(saved: dict[str, Any], cfg: NavigatorConfig, vocab: dict[str, Any] | None,
                      path: str, *, precision: bool = False) -> None:
     """Refuse a checkpoint of another navigator config (e.g. another preset) or another vocab.
@@ -340,7 +334,7 @@ def checkpoint_navigator_config(path: str) -> NavigatorConfig:
     """The NavigatorConfig the checkpoint folder ``path`` was trained with (including the depth
     normalisation of a native-data run; fields newer than the checkpoint and the compile-only
     ones, :data:`COMPILE_ONLY_NAVIGATOR_FIELDS`, get their defaults)."""
-    saved = _read_ckpt_config(path)
+    saved = checkpoint.read_config(path)
     if "navigator" not in saved:
         raise checkpoint.CheckpointError(f"{path}: its config has no 'navigator' section")
     return from_dict(NavigatorConfig, _without_compile_only(with_added_defaults(saved["navigator"])))
@@ -349,7 +343,7 @@ def checkpoint_navigator_config(path: str) -> NavigatorConfig:
 def checkpoint_lr(path: str) -> float:
     """The peak lr the checkpoint folder ``path`` was trained with (its config's ``optim.lr``;
     OptimConfig's default for a config without an ``optim`` section)."""
-    return float(_read_ckpt_config(path).get("optim", {}).get("lr", OptimConfig().lr))
+    return float(checkpoint.read_config(path).get("optim", {}).get("lr", OptimConfig().lr))
 
 
 def run_vocab_path(path: str) -> str:
@@ -368,7 +362,7 @@ def load_navigator(path: str, cfg: NavigatorConfig | None = None,
         cfg = checkpoint_navigator_config(path)
     vocab_path = run_vocab_path(path) if vocab_path is None else vocab_path
     tok = Tokenizer.from_vocab(vocab_path)
-    saved = _read_ckpt_config(path)
+    saved = checkpoint.read_config(path)
     check_checkpoint(saved, cfg, vocab_fingerprint(tok), path)
     if tok.vocab_size > cfg.language.vocab_size:
         raise checkpoint.CheckpointError(
@@ -602,7 +596,7 @@ def train(
     path = checkpoint.latest(ckpt_dir) if os.path.isdir(ckpt_dir) else None
     if path is not None:
         # configs first: another preset / vocab is named before any array is read
-        saved_cfg = _read_ckpt_config(path)
+        saved_cfg = checkpoint.read_config(path)
         check_checkpoint(saved_cfg, cfg, run_cfg["vocab"], path, precision=True)
         check_resume(saved_cfg.get("train", {}), run_cfg["train"], path)
         params, opt_state, saved_cfg, extra = checkpoint.load(path, params, opt_state)
