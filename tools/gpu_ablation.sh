@@ -10,6 +10,10 @@
 # The table, eval reports, step markers and logs stay in RUN (a later call on the warm machine
 # resumes there) and are tarred to OUT/abl.tgz after the timeout, so a cut run still returns what
 # it finished ($OUT returns only a few files; the tarball is one).
+# A step still running at TIMEOUT_S gets SIGTERM (training and DAgger checkpoint and stop; an
+# evaluation cannot stop inside its compiled rollout), and SIGKILL KILL_S [20] s later, so the
+# tarball is always written: keep TIMEOUT_S + KILL_S + ~40 s (install, tar) under the call's
+# limit. Session 34 lost a call's results to a plain `timeout` waiting on an evaluation.
 # The carry is capped at 64 MiB: with four rows in abl_rows, move .whl/mujoco_studio-*.whl and
 # .whl/pyopengl-*.whl aside for the call (nothing run here imports them; NOTES.md, session 33).
 set -u
@@ -22,11 +26,13 @@ RUN=${RUN:-/tmp/abl/out}
 mkdir -p "$WORK" "$OUT" "$RUN"
 [ -d "$WORK/r2r_train" ] || cp -r data/repro/r869/train_869 "$WORK/r2r_train"
 [ -d "$WORK/r2r_eval" ] || cp -r data/repro/r869/unseen_1000 "$WORK/r2r_eval"
-timeout "$TIMEOUT_S" python -m experiments.ablation --out "$RUN" --work "$WORK" --tasks r2r \
+timeout -k "${KILL_S:-20}" "$TIMEOUT_S" python -m experiments.ablation --out "$RUN" --work "$WORK" --tasks r2r \
   --rows "$ROWS" --preset small --world paper --train-episodes 869 \
   --eval-episodes "${EVAL_EPISODES:-1000}" --train-houses 64 --eval-houses 16 \
   --eval-batch "${EVAL_BATCH:-1024}" --matmul-precision tensorfloat32 --t-buckets 3 \
   ${ADOPT:+--adopt "$ADOPT"} ${DRY:+--dry-run} > "$RUN/ablation.log" 2>&1
 echo "ablation rc=$?"
-tar czf "$OUT/abl.tgz" -C "$(dirname "$RUN")" "$(basename "$RUN")"
+# DAgger runs live in WORK (their checkpoints hold the 2.5 GiB buffer): their logs come back too
+tar czf "$OUT/abl.tgz" -C "$(dirname "$RUN")" "$(basename "$RUN")" \
+  $(cd / && ls -d "${WORK#/}"/*.dagger/{log.jsonl,config.json,loss.png} 2>/dev/null | sed 's|^|-C / |')
 tail -30 "$RUN/ablation.log"
