@@ -32,7 +32,21 @@ timeout -k "${KILL_S:-20}" "$TIMEOUT_S" python -m experiments.ablation --out "$R
   --eval-batch "${EVAL_BATCH:-1024}" --matmul-precision tensorfloat32 --t-buckets 3 \
   ${ADOPT:+--adopt "$ADOPT"} ${DRY:+--dry-run} > "$RUN/ablation.log" 2>&1
 echo "ablation rc=$?"
-# DAgger runs live in WORK (their checkpoints hold the 2.5 GiB buffer): their logs come back too
+# DAgger runs live in WORK, and their checkpoints hold the 2.5 GiB buffer: their logs and a
+# params-only copy of the newest checkpoint (manifest, params, config: enough to evaluate it,
+# not to resume; checkpoint.verify(opt_state=False)) come back too, under dagger/<run>/
+DAG=$RUN/../dagger_copy
+rm -rf "$DAG"
+for d in "$WORK"/*.dagger; do
+  [ -d "$d" ] || continue
+  c=$(ls -d "$d"/checkpoints/ckpt_[0-9]* 2>/dev/null | sort | tail -1)
+  mkdir -p "$DAG/$(basename "$d")"
+  cp "$d"/{log.jsonl,config.json,loss.png,vocab.txt} "$DAG/$(basename "$d")/" 2>/dev/null
+  if [ -n "$c" ]; then
+    mkdir -p "$DAG/$(basename "$d")/checkpoints/$(basename "$c")"
+    cp "$c"/{manifest.json,params.safetensors,config.json} "$DAG/$(basename "$d")/checkpoints/$(basename "$c")/"
+  fi
+done
 tar czf "$OUT/abl.tgz" -C "$(dirname "$RUN")" "$(basename "$RUN")" \
-  $(cd / && ls -d "${WORK#/}"/*.dagger/{log.jsonl,config.json,loss.png} 2>/dev/null | sed 's|^|-C / |')
+  $( [ -d "$DAG" ] && echo "-C $(dirname "$DAG") $(basename "$DAG")")
 tail -30 "$RUN/ablation.log"

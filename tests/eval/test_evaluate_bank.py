@@ -62,6 +62,13 @@ def test_memory_checkpoint_with_bank_end_to_end(data, tmp_path, capsys):
     res = check_report_seen(out, 3)
     assert res["agent"] == "navigator_short_long"
     assert res["bank"]["episodes"] == 4 and 0 < res["bank"]["kept"] <= 32 and res["bank"]["data"] == data
+    assert res["bank"]["render_s"] > 0 and res["bank"]["features_s"] > 0
+    # the evaluation's wall time split by part: every part timed once, together at most the whole
+    ph = res["timing"]["phases_s"]
+    assert list(ph) == ["setup", "load", "bank", "houses", "rollouts", "figures", "attention"], ph
+    assert all(v >= 0 for v in ph.values()) and sum(ph.values()) <= res["wall_s"]
+    assert ph["bank"] >= res["bank"]["render_s"] + res["bank"]["features_s"]
+    assert "Wall time by part (s): setup " in open(os.path.join(out, "results.md")).read()
     cfg = json.load(open(os.path.join(out, "config.json")))
     assert cfg["eval"]["bank"] == data and cfg["eval"]["bank_capacity"] == 32
     # refusals, before any rollout

@@ -17,6 +17,7 @@ encoded ``chunk`` at a time, so host memory holds only that many episodes' prepr
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Any
 
 import numpy as np
@@ -82,12 +83,17 @@ def bank_from_dataset(params: Any, ncfg: NavigatorConfig, tok: Tokenizer, data_d
     t_max = max(shard_data.fed_rows(e) for e in eps)
     feats, acts, valid = [], [], []
     features = precision.scoped(navigator.episode_features, matmul_precision)
+    render_s = features_s = 0.0  # re-rendering + preprocessing, and the visual-token pass (incl. compiles)
     for i in range(0, len(eps), chunk):
         sub = dataclasses.replace(ds, episodes=eps[i:i + chunk])
+        t0 = time.perf_counter()
         arr = shard_data.encode_native(sub, tok, ncfg.vision, ncfg.language.max_len, ncfg.num_actions,
                                        t_max, render_batch=render_batch)
         b = arr.batch(np.arange(len(arr)))  # rgb [chunk, T, h, w, 3], depth [chunk, T, dh, dw, 1]
+        t1 = time.perf_counter()
         feats.append(features(params, b["rgb"], b["depth"], ncfg))  # [chunk, T, H]
+        render_s += t1 - t0
+        features_s += time.perf_counter() - t1
         acts.append(arr.actions)
         valid.append(arr.valid)
     f = np.concatenate(feats)  # [E, T, H]
@@ -95,5 +101,6 @@ def bank_from_dataset(params: Any, ncfg: NavigatorConfig, tok: Tokenizer, data_d
     bank = memory.build_bank(f, a, v, capacity, ncfg.num_actions)
     info = {"data": data_dir, "episodes": len(eps), "steps": int(v.sum()), "capacity": int(capacity),
             "kept": int(np.asarray(bank.valid).sum()), "topk": ncfg.memory_cfg.long_topk,
-            "weight": ncfg.memory_cfg.long_weight, "notes": notes}
+            "weight": ncfg.memory_cfg.long_weight, "render_s": render_s, "features_s": features_s,
+            "notes": notes}
     return bank, info

@@ -174,6 +174,9 @@ def write_markdown(path: str, results: dict[str, Any]) -> str:
                       f"{t.get('batch', '?')}; batches after the first, or the first incl. compile when it is the "
                       f"only one); {t.get('rollout_s', 0):.1f} s of rollouts, first batch incl. compile "
                       f"{t.get('first_batch_s', 0):.1f} s."]
+        if t.get("phases_s"):
+            lines += ["", "Wall time by part (s): " + ", ".join(f"{k} {v:.1f}" for k, v in t["phases_s"].items())
+                      + f"; total {results.get('wall_s', sum(t['phases_s'].values())):.1f}."]
     if results.get("notes"):
         lines += ["", "## Notes", ""] + [f"- {n}" for n in results["notes"]]
     with open(path, "w") as f:

@@ -320,6 +320,13 @@ def expert_row(e: S.Episode, long_horizon: bool, d_s: float) -> dict[str, Any]:
 def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: bool = True) -> dict[str, Any]:
     """Run the evaluation ``ecfg``; returns the results dict (also written to ``ecfg.out``)."""
     t_start = time.perf_counter()
+    phases_s: dict[str, float] = {}  # wall seconds per part of the evaluation (results timing.phases_s)
+    lap_t = [t_start]
+
+    def lap(name: str) -> None:  # the seconds since the previous lap go to phases_s[name]
+        now = time.perf_counter()
+        phases_s[name] = phases_s.get(name, 0.0) + now - lap_t[0]
+        lap_t[0] = now
     # ---- cheap checks first: dataset manifest, split vs task, checkpoint config -------------
     try:
         manifest = S.load_manifest(ecfg.data)
@@ -400,6 +407,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
     d_s = float(nav_cfg.success_distance)
     mounts = ecfg.mounts or (nav_cfg.camera.mount,)
     n_dec = cl.num_decisions(nav_cfg) + (nav.MAX_SUBTASKS if lh else 0)
+    lap("setup")  # checks, episode loading, policy
     # ---- agent, tokens --------------------------------------------------------------------
     params, tok = None, None
     bank, bank_key, bank_doc = None, (), None
@@ -412,6 +420,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
         if enc.num_truncated:
             notes.append(f"{enc.num_truncated} instructions were truncated to language.max_len="
                          f"{ncfg.language.max_len} tokens.")
+        lap("load")  # the checkpoint's params, the instruction tokens
         if ecfg.bank:
             from vln_jax.eval.bank import BankError, bank_from_dataset
 
@@ -425,6 +434,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
                 raise EvalError(str(e)) from None
             notes.extend(bank_doc.pop("notes"))
             log(f"long-term bank: {bank_doc['kept']} entries from {bank_doc['episodes']} episodes of {ecfg.bank}")
+            lap("bank")  # re-rendering and encoding the bank's training episodes
             # the bank is baked into the compiled rollout as a constant: key it by its contents (a
             # re-saved checkpoint or a regenerated bank dataset at the same paths makes a new bank)
             bank_key = ("bank", bank_digest(bank))
@@ -442,6 +452,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
         agent = cl.baseline_agent(nav_cfg, dcfg.expert)._replace(name=ecfg.agent)
         params = jnp.int32(cl.BASELINES.index(ecfg.agent))
         agent_key = ("baseline", dcfg.expert)
+    lap("load")
     houses = E.build_houses(dcfg, eps, log)
     tables = E.tables(houses, eps, dcfg.field_slots, ids, mask)
     # the rebuilt fields must give the recorded start distances: checked before any rollout
@@ -456,6 +467,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
         log(f"warning: {notes[-1]}")
     gt_len = np.asarray([float(e.fields["gt_distances"][0]) for e in eps])
     os.makedirs(ecfg.out, exist_ok=True)
+    lap("houses")  # scenes, goal fields, the start-distance check
     # ---- rollouts ------------------------------------------------------------------------
     n = len(eps)
     b = min(ecfg.batch, n)
@@ -542,6 +554,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
         lang = jax.ShapeDtypeStruct((ncfg.language.max_len, ncfg.language.hidden_size), jnp.float32)
         timing["carry_bytes"] = int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(
             jax.eval_shape(lambda lg: navigator.init_carry(lg, ncfg), lang))))
+    lap("rollouts")  # incl. their compile
     # ---- metrics -------------------------------------------------------------------------
     summary = R.summarize(rows, lh, d_s)
     exp_rows = [dict(expert_row(e, lh, d_s), mount=dcfg.nav.camera.mount) for e in eps]
@@ -571,6 +584,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
             R.save_episode_video(p, house, scene, envs[mount].cfg.camera, kp["qpos0"][:3], kp["qpos0"][3:7],
                                  kp["pos"], kp["quat"], kp["probs"], r["actions"], goal, e.steps["robot_pos"][:, :2])
             files["videos"].append(os.path.relpath(p, ecfg.out))
+    lap("figures")  # metrics, maps, videos
     if want_att:
         k = min(ecfg.videos, n)
         inv = {v: t for t, v in tok.vocab.items()}
@@ -594,6 +608,8 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
                                  recs.probs[j][steps], recs.action[j][steps], toks,
                                  f"episode {int(e.index)} ({mount}): {e.meta['instruction'][:80]}")
                 files["attention"].append(os.path.relpath(p, ecfg.out))
+    lap("attention")  # attention plots (and their own rollout when the metrics batch did not record it)
+    timing["phases_s"] = phases_s
     # ---- write ---------------------------------------------------------------------------
     step = None
     if ckpt is not None:
