@@ -241,6 +241,12 @@ def load_policy(spec: str, dataset_sha: str) -> tuple[Any, str, str, float | Non
 # ---------------------------------------------------------------------------------------------
 
 
+# device bytes of one batch's recorded attention [B, T, ...] below which the metrics rollout
+# records it for the figures instead of compiling a second rollout (250 MiB at batch 1000 for
+# the small preset with MGDM memory; a 1000-episode eval peaks at ~6 GiB)
+ATTENTION_INLINE_BYTES = 1 << 30
+
+
 class Slim(NamedTuple):
     """What the host needs of a rollout (frames and fields stay on the device)."""
 
@@ -255,12 +261,17 @@ class Slim(NamedTuple):
     recs: cl.StepRecord  # [B, T]
 
 
-def slim_rollout(rollout: Callable) -> Callable:
-    """jit(tables, idx, key) -> Slim: gather the episodes, roll out, keep the host's part."""
+def slim_rollout(rollout: Callable, attention_rows: int | None = None) -> Callable:
+    """jit(tables, idx, key) -> Slim: gather the episodes, roll out, keep the host's part.
+    ``attention_rows``: keep the recorded attention of the batch's first that many episodes
+    only (the figures' episodes; the rest never leaves the device)."""
 
     @sim_jit
     def run(params, tables: E.Tables, idx: jax.Array, key: jax.Array) -> Slim:  # noqa: ANN001
         s0, s_t, recs = rollout(params, E.gather(tables, idx), key)
+        if attention_rows is not None:
+            recs = recs._replace(lang_attention=recs.lang_attention[:attention_rows],
+                                 visual_attention=recs.visual_attention[:attention_rows])
         return Slim(s0.distance, s0.data.qpos[:, :7], s_t.fell, s_t.collisions, s_t.control_steps, s_t.n_subtasks,
                     s_t.subtask_success, s_t.subtask_ne, recs)
 
@@ -484,22 +495,25 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
         bar = tqdm(total=n * len(mounts), unit="ep", desc=f"eval {agent.name}", dynamic_ncols=True)
     key = jax.random.key(ecfg.seed)
     envs = {}
-    # navigator attention figures: while the attention of a batch is small (<= 64 MB), the metrics
-    # rollout records it (one program to compile, the first batch's kept); beyond that a second,
-    # attention-recording rollout runs on the first episodes after the metrics
+    # navigator attention figures: while the attention of a batch fits ATTENTION_INLINE_BYTES of
+    # device memory, the metrics rollout records it and returns the first batch's first episodes'
+    # (one program to compile); beyond that a second, attention-recording rollout (a second
+    # compile: ~1-2 min on a GPU) runs on the first episodes after the metrics
     want_att = ecfg.agent == "navigator" and ecfg.videos > 0
     att_bytes = 4 * b * n_dec * sum(int(np.prod(sh)) for sh in agent.attention_shape)  # recorded per batch
-    inline_att = want_att and att_bytes <= 64 * 2**20
+    inline_att = want_att and att_bytes <= ATTENTION_INLINE_BYTES
+    att_rows = min(ecfg.videos, b) if inline_att else None
     att_recs: dict[str, Any] = {}
 
     def build():  # noqa: ANN202
         from vln_jax.world import physics
 
         env = nav.NavEnv(physics.make_world(dcfg.physics), policy, nav_cfg)
-        return env, slim_rollout(cl.make_rollout(env, agent, record_attention=inline_att, decisions=n_dec))
+        return env, slim_rollout(cl.make_rollout(env, agent, record_attention=inline_att, decisions=n_dec),
+                                 attention_rows=att_rows)
 
     # one program for every mount: the camera offset is an input (EpisodeInputs.cam_offset)
-    base_env, run = cached_slim_rollout((dcfg.physics, nav_cfg, policy_sha, agent_key, inline_att, n_dec), build)
+    base_env, run = cached_slim_rollout((dcfg.physics, nav_cfg, policy_sha, agent_key, att_rows, n_dec), build)
     try:
         for mount in mounts:
             ncam = dataclasses.replace(nav_cfg, camera=dataclasses.replace(nav_cfg.camera, mount=mount))
