@@ -33,8 +33,9 @@ timeout -k "${KILL_S:-20}" "$TIMEOUT_S" python -m experiments.ablation --out "$R
   ${ADOPT:+--adopt "$ADOPT"} ${DRY:+--dry-run} > "$RUN/ablation.log" 2>&1
 echo "ablation rc=$?"
 # DAgger runs live in WORK, and their checkpoints hold the 2.5 GiB buffer: their logs and a
-# params-only copy of the newest checkpoint (manifest, params, config: enough to evaluate it,
-# not to resume; checkpoint.verify(opt_state=False)) come back too, under dagger/<run>/
+# params-only copy of the newest checkpoint as checkpoints/best (manifest, params, config: enough
+# for `evaluate --checkpoint dagger_copy/<run>`, not to resume; checkpoint.verify(opt_state=False);
+# FROM names the step folder) come back too, under dagger_copy/<run>/
 DAG=$RUN/../dagger_copy
 rm -rf "$DAG"
 for d in "$WORK"/*.dagger; do
@@ -43,8 +44,9 @@ for d in "$WORK"/*.dagger; do
   mkdir -p "$DAG/$(basename "$d")"
   cp "$d"/{log.jsonl,config.json,loss.png,vocab.txt} "$DAG/$(basename "$d")/" 2>/dev/null
   if [ -n "$c" ]; then
-    mkdir -p "$DAG/$(basename "$d")/checkpoints/$(basename "$c")"
-    cp "$c"/{manifest.json,params.safetensors,config.json} "$DAG/$(basename "$d")/checkpoints/$(basename "$c")/"
+    mkdir -p "$DAG/$(basename "$d")/checkpoints/best"
+    cp "$c"/{manifest.json,params.safetensors,config.json} "$DAG/$(basename "$d")/checkpoints/best/"
+    echo "$(basename "$c")" > "$DAG/$(basename "$d")/checkpoints/best/FROM"
   fi
 done
 tar czf "$OUT/abl.tgz" -C "$(dirname "$RUN")" "$(basename "$RUN")" \
