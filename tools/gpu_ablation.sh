@@ -6,7 +6,9 @@
 # e.g. ROWS=baseline,short_long,topological (evaluation only), then dagger / combined (DAgger +
 # evaluation) in later calls. env: ADOPT [abl_rows/adopt.json] (carry [".whl", "abl_rows"];
 # "" trains every row here), WORK [/tmp/abl/work], RUN [/tmp/abl/out] (the ablation's --out),
-# EVAL_EPISODES [1000], EVAL_BATCH [1024], DRY [""; "1": print the steps only].
+# EVAL_EPISODES [1000], EVAL_BATCH [1024], DRY [""; "1": print the steps only], TASKS [r2r;
+# "long_horizon" or "r2r,long_horizon": the long-horizon sets are generated here (seeds 0 / 1, as
+# the r2r ones were) and come back as OUT/lh_data.tgz, to commit beside data/repro/r869].
 # The table, eval reports, step markers and logs stay in RUN (a later call on the warm machine
 # resumes there) and are tarred to OUT/abl.tgz after the timeout, so a cut run still returns what
 # it finished ($OUT returns only a few files; the tarball is one).
@@ -24,9 +26,12 @@ ADOPT=${ADOPT-abl_rows/adopt.json}
 WORK=${WORK:-/tmp/abl/work}
 RUN=${RUN:-/tmp/abl/out}
 mkdir -p "$WORK" "$OUT" "$RUN"
-[ -d "$WORK/r2r_train" ] || cp -r data/repro/r869/train_869 "$WORK/r2r_train"
-[ -d "$WORK/r2r_eval" ] || cp -r data/repro/r869/unseen_1000 "$WORK/r2r_eval"
-timeout -k "${KILL_S:-20}" "$TIMEOUT_S" python -m experiments.ablation --out "$RUN" --work "$WORK" --tasks r2r \
+TASKS=${TASKS:-r2r}
+case ",$TASKS," in *,r2r,*)
+  [ -d "$WORK/r2r_train" ] || cp -r data/repro/r869/train_869 "$WORK/r2r_train"
+  [ -d "$WORK/r2r_eval" ] || cp -r data/repro/r869/unseen_1000 "$WORK/r2r_eval" ;;
+esac
+timeout -k "${KILL_S:-20}" "$TIMEOUT_S" python -m experiments.ablation --out "$RUN" --work "$WORK" --tasks "$TASKS" \
   --rows "$ROWS" --preset small --world paper --train-episodes 869 \
   --eval-episodes "${EVAL_EPISODES:-1000}" --train-houses 64 --eval-houses 16 \
   --eval-batch "${EVAL_BATCH:-1024}" --matmul-precision tensorfloat32 --t-buckets 3 \
@@ -51,4 +56,6 @@ for d in "$WORK"/*.dagger; do
 done
 tar czf "$OUT/abl.tgz" -C "$(dirname "$RUN")" "$(basename "$RUN")" \
   $( [ -d "$DAG" ] && echo "-C $(dirname "$DAG") $(basename "$DAG")")
+LH=$(cd "$WORK" && ls -d long_horizon_train long_horizon_eval 2>/dev/null)
+[ -n "$LH" ] && tar czf "$OUT/lh_data.tgz" -C "$WORK" $LH && ls -la "$OUT/lh_data.tgz"
 tail -30 "$RUN/ablation.log"
