@@ -102,17 +102,39 @@ def test_batched_equals_single(model):
         np.testing.assert_allclose(np.asarray(out[i]), np.asarray(apply(params, *e).logits), rtol=1e-4, atol=1e-5)
 
 
-def two_episode_batch(seeds: tuple[int, int]) -> dict:
-    """A training batch of two 2-step episodes, the second padded at t=1 (``loop.train_step``
-    keys); both tests below use these shapes, so they share one compiled fp32 train step."""
-    eps = [episode(s, t=2) for s in seeds]
-    b = dict(zip(("ids", "lang_mask", "rgb", "depth"), (jnp.stack(x) for x in zip(*eps))))
-    b["actions"] = jnp.array([[0, 1], [2, 2]], jnp.int32)
-    b["valid"] = jnp.array([[1, 1], [1, 0]], bool)
-    return b
+T_TRAIN = 5  # tests/train/test_native_train.py's training batches: B = 2, T = 5 (its longest episode)
+
+
+def two_episode_batch(seeds: tuple[int, int]) -> tuple:
+    """A training batch as ``loop.train`` feeds ``loop.train_step``: two episodes of T_TRAIN
+    steps, the second padded after 3 steps; raw uint8 frames and metre depths, sharded over a
+    1-device data mesh and preprocessed by ``data.prepare_batch``. Both tests below use it with
+    params replicated over that mesh and typed keys, as the loop does: small preset, B = 2,
+    T = 5 and lr 1e-3 are test_native_train's steps too, so the fp32 train step is one compiled
+    program for both files (a persistent-cache hit in whichever runs second)."""
+    from vln_jax.train import data as data_mod
+    from vln_jax.train import parallel
+
+    vc = CFG.vision
+    rng = np.random.default_rng(seeds[0])
+    ids, mask = (np.stack(x) for x in zip(*(episode(s)[:2] for s in seeds)))
+    raw = {"ids": ids, "lang_mask": mask,
+           "actions": np.array([[0, 1, 2, 1, 0], [2, 2, 1, 0, 0]], np.int32),
+           "valid": np.array([[1, 1, 1, 1, 1], [1, 1, 1, 0, 0]], bool),
+           "rgb_raw": rng.integers(0, 256, (2, T_TRAIN, vc.image_height, vc.image_width, 3), dtype=np.uint8),
+           "depth_raw": rng.uniform(0.2, 5.0, (2, T_TRAIN, vc.depth_height, vc.depth_width)).astype(np.float32)}
+    mesh = parallel.data_mesh(jax.devices()[:1])
+    return data_mod.prepare_batch(parallel.shard_batch(raw, mesh), vc), mesh
 
 
 OCFG = OptimConfig(lr=1e-3)
+
+
+def replicated_state(params, mesh) -> tuple:  # noqa: ANN001
+    """(params, AdamW state) replicated over ``mesh`` (``loop.train``'s layout)."""
+    from vln_jax.train import parallel
+
+    return parallel.replicate((params, optim.init(params, OCFG)), mesh)
 
 
 def test_it_learns_two_episodes():
@@ -121,11 +143,11 @@ def test_it_learns_two_episodes():
     from vln_jax.train.loop import train_step
 
     params = jax.jit(nav.init, static_argnums=1)(jax.random.PRNGKey(1), CFG)
-    b = two_episode_batch((5, 6))
-    state = optim.init(params, OCFG)
+    b, mesh = two_episode_batch((5, 6))
+    params, state = replicated_state(params, mesh)
     first = None
     for i in range(60):
-        params, state, st = train_step(params, state, b, jax.random.PRNGKey(100 + i), CFG, OCFG)
+        params, state, st = train_step(params, state, b, jax.random.fold_in(jax.random.key(100), i), CFG, OCFG)
         first = float(st["loss"]) if first is None else first
     assert float(st["loss"]) < 0.3 * first, (first, float(st["loss"]))
 
@@ -161,10 +183,10 @@ def test_mixed_precision_bf16_close_to_fp32():
 
     cfg16 = dataclasses.replace(CFG, compute_dtype="bfloat16")
     params = jax.jit(nav.init, static_argnums=1)(jax.random.PRNGKey(3), CFG)
-    b = two_episode_batch((8, 9))
-    key = jax.random.PRNGKey(4)
-    p32, _, s32 = train_step(params, optim.init(params, OCFG), b, key, CFG, OCFG)
-    p16, o16, s16 = train_step(params, optim.init(params, OCFG), b, key, cfg16, OCFG)
+    b, mesh = two_episode_batch((8, 9))
+    key = jax.random.key(4)
+    p32, _, s32 = train_step(*replicated_state(params, mesh), b, key, CFG, OCFG)
+    p16, o16, s16 = train_step(*replicated_state(params, mesh), b, key, cfg16, OCFG)
     assert abs(float(s16["loss"]) - float(s32["loss"])) < 2e-2 * float(s32["loss"]), (s16, s32)
     assert abs(float(s16["grad_norm"]) / float(s32["grad_norm"]) - 1) < 0.1
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(p16)), "master weights must stay f32"

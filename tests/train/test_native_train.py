@@ -41,7 +41,8 @@ from vln_jax.train.config import OptimConfig
 # only, so the generator's compiled rollout is the shared dataset's
 DCFG = dataclasses.replace(helpers.r2r_dataset_config(), keep_failures=True,
                            task=TaskConfig(min_distance=1.5, max_distance=4.0))
-LENGTHS = (5, 3, 4, 2, 5, 1)  # actions per episode after the edit
+LENGTHS = (5, 3, 4, 2, 5, 1)  # actions per episode after the edit (T = 5: tests/model/test_navigator.py
+# trains at B = 2, T = 5 too, so the two files share one compiled train step)
 CFG = preset("small")
 KW = dict(batch_size=2, val_every=100, ckpt_every=2, seed=0, progress=False,
           optim_cfg=OptimConfig(lr=1e-3), render_batch=16)
