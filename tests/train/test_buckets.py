@@ -123,30 +123,39 @@ def test_a_batch_cut_to_its_bucket_edge_gives_the_full_batch_loss_terms():
     the optimiser sees: the recurrent step at t reads only steps <= t, and the cut steps are
     masked. Same loss terms to float32 rounding (small preset). The loss is then the same
     function of the params, so its gradient is too (a jax.grad check here cost ~60 s of
-    compile in the suite: checked once by hand in session 22, max rel. diff < 1e-4)."""
+    compile in the suite: checked once by hand in session 22, max rel. diff < 1e-4).
+
+    The batches go through ``loop.evaluate``'s layout (sharded over a 1-device data mesh,
+    preprocessed by ``data.prepare_batch``, params replicated) at B = 2: the full batch (T = 16)
+    is the validation step of the training test above, the cut one (T = 5) that of
+    tests/train/test_native_train.py and test_loop.py, so both are compiled programs already."""
     import jax
 
     from vln_jax.model.navigator import init, preset
+    from vln_jax.train import parallel
     from vln_jax.train.loop import eval_step
 
     cfg = preset("small")
     vc = cfg.vision
-    lens, t_max = [3, 5, 2], 11
+    lens, t_max = [5, 2], 16
     rows = sum(lens)
     rng = np.random.default_rng(4)
     frames = data_mod.FrameRows(
         rng.integers(0, 256, (rows, vc.image_height, vc.image_width, 3), dtype=np.uint8),
         rng.uniform(0.2, 5.0, (rows, vc.image_height, vc.image_width)).astype(np.float32))
-    ids, lmask, actions, valid = data_mod.padded_labels(3, t_max, cfg.language.max_len)
+    ids, lmask, actions, valid = data_mod.padded_labels(2, t_max, cfg.language.max_len)
     for i, n in enumerate(lens):
         ids[i, :6], lmask[i, :6] = rng.integers(5, 90, 6), True
         valid[i, :n] = True
         actions[i, :n] = rng.integers(0, 3, n)
     arr = data_mod.EpisodeArrays(ids, lmask, actions, valid, np.cumsum([0] + lens[:-1]), frames, vc)
-    params = init(jax.random.key(0), cfg)
+    mesh = parallel.data_mesh(jax.devices()[:1])
+    params = parallel.replicate(init(jax.random.key(0), cfg), mesh)
 
-    full = data_mod.prepare_batch(arr.raw_batch([0, 1, 2]), vc)  # T = 11
-    cut = data_mod.prepare_batch(arr.raw_batch([0, 1, 2], t=5), vc)  # T = 5, the longest episode
+    def batch(t):  # noqa: ANN001, ANN202
+        return data_mod.prepare_batch(parallel.shard_batch(arr.raw_batch([0, 1], t=t), mesh), vc)
+
+    full, cut = batch(None), batch(5)  # T = 16; T = 5, the longest episode
     assert full["rgb"].shape[1] == t_max and cut["rgb"].shape[1] == 5
     o_full, o_cut = eval_step(params, full, cfg), eval_step(params, cut, cfg)
     assert int(o_full["n_valid"]) == int(o_cut["n_valid"]) == sum(lens)
