@@ -156,20 +156,20 @@ def test_pallas_non_finite_pose(houses):
     """A NaN / inf / zero-quaternion pose gives valid=False, depth all NaN, semantic all -1 (and
     the same rgb as render.py, which renders such a camera at the origin); good envs in the same
     batch are unaffected."""
-    _, scenes, pos, quat = houses
-    sl = slice(0, 4)
-    sc = jax.tree.map(lambda x: np.asarray(x)[sl], scenes)
-    p, q = pos[sl].copy(), quat[sl].copy()
+    _, sc, pos, quat = houses
+    # all 12 cameras (the batch of test_pallas_equals_bruteforce[16x16]: its two programs), the
+    # poses of cameras 1-3 made bad
+    p, q = pos.copy(), quat.copy()
     p[1, 1] = np.nan
     q[2, 0] = np.inf
     q[3] = 0.0
-    got = rp.render_pallas_batch_jit(sc, p, q, cfg=CFG_SQ)
+    got = rp.render_pallas_batch_jit(sc, p, q, cfg=CFG_SQ, tiled=True)
     ref = render.render_bruteforce_batch_jit(sc, p, q, cfg=CFG_SQ)
     _assert_equal(got, ref, "non-finite poses")
-    assert np.asarray(got.valid).tolist() == [True, False, False, False]
-    assert np.all(np.isnan(np.asarray(got.depth[1:])))
-    assert np.all(np.asarray(got.semantic[1:]) == -1)
-    assert np.all(np.isfinite(np.asarray(got.depth[0])))
+    assert np.asarray(got.valid).tolist() == [True, False, False, False] + [True] * (len(p) - 4)
+    assert np.all(np.isnan(np.asarray(got.depth[1:4])))
+    assert np.all(np.asarray(got.semantic[1:4]) == -1)
+    assert np.all(np.isfinite(np.asarray(got.depth[0]))) and np.all(np.isfinite(np.asarray(got.depth[4:])))
     with pytest.raises(ValueError, match="cam_pos must be"):
         rp.render_pallas_batch(sc, p[0], q[0], CFG_SQ)
 
