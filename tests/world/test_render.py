@@ -590,10 +590,11 @@ def test_vmap_of_render_uses_batch_rule(generated):
     _assert_frames_equal(g(sc, pos[sl], quat[sl]), ref, "lax.map(render, batch_size=3)")
     one = jax.tree.map(lambda x: x[0], sc)
     h = sim_jit(jax.vmap(lambda p, q: render.render(one, p, q, CFG_T)))
+    # 4 poses: the reference is the B = 4 brute-force program of test_tiled_overflow_fallback_is_exact
     ref1 = render.render_bruteforce_batch_jit(
-        jax.tree.map(lambda x: np.broadcast_to(x, (2, *x.shape)), one), pos[:2], quat[:2], cfg=CFG_T
+        jax.tree.map(lambda x: np.broadcast_to(x, (4, *x.shape)), one), pos[:4], quat[:4], cfg=CFG_T
     )
-    _assert_frames_equal(h(pos[:2], quat[:2]), ref1, "vmap(render) over poses, one house")
+    _assert_frames_equal(h(pos[:4], quat[:4]), ref1, "vmap(render) over poses, one house")
 
 
 def test_tiling_validation_and_flops():
