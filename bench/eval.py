@@ -84,6 +84,7 @@ def part_fns(cfg, policy, policy_sha: str, ncfg) -> dict:  # noqa: ANN001
     from vln_jax.eval import closed_loop as cl
     from vln_jax.nav import env as nav
     from vln_jax.nav.expert import FORWARD
+    from vln_jax.sim_jit import sim_jit
     from vln_jax.world import physics
 
     key = (cfg.physics, cfg.nav, policy_sha, ncfg)
@@ -92,12 +93,13 @@ def part_fns(cfg, policy, policy_sha: str, ncfg) -> dict:  # noqa: ANN001
         agent = cl.navigator_agent(ncfg, long_horizon=False)
         _PARTS[key] = {
             "env": env, "agent": agent,
-            "reset": jax.jit(jax.vmap(lambda e: nav.reset(env, e.scene, e.fields, e.n_subtasks, e.start))),
+            # the simulation parts with sim_jit's options, as the whole rollout (closed_loop's)
+            "reset": sim_jit(jax.vmap(lambda e: nav.reset(env, e.scene, e.fields, e.n_subtasks, e.start))),
             # the navigator's params are arguments (as in the whole rollout), not constants folded in
             "init": jax.jit(jax.vmap(agent.init, in_axes=(None, 0))),
             "model": jax.jit(jax.vmap(lambda p, c, s, k: agent.act(p, c, s, k)[1], in_axes=(None, 0, 0, 0))),
-            "physics": jax.jit(jax.vmap(lambda s: _strip(nav.step(env, s, jnp.int32(FORWARD))).data.qpos)),
-            "render": jax.jit(jax.vmap(lambda s: nav.observe(env, s.data, s.scene, s.cam_offset))),
+            "physics": sim_jit(jax.vmap(lambda s: _strip(nav.step(env, s, jnp.int32(FORWARD))).data.qpos)),
+            "render": sim_jit(jax.vmap(lambda s: nav.observe(env, s.data, s.scene, s.cam_offset))),
             "language": jax.jit(jax.vmap(lambda p, e: agent.init(p, e)[0], in_axes=(None, 0))),
         }
     return _PARTS[key]
