@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import robot
 
 DT = 0.004
@@ -75,7 +76,7 @@ def _c_rollout(model: mujoco.MjModel, ctrls: np.ndarray) -> np.ndarray:
     return out
 
 
-@jax.jit
+@sim_jit  # the simulation programs' compile options (vln_jax.sim_jit), as the envs use
 def _mjx_rollout(mx: mjx.Model, dx: mjx.Data, ctrls: jax.Array) -> jax.Array:
     """[T, 19] qpos after each MJX step; ctrls [T, 12]."""
 
