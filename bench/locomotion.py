@@ -62,6 +62,7 @@ from vln_jax.config import from_dict, to_dict
 from vln_jax.locomotion import env as E
 from vln_jax.locomotion import policy as P
 from vln_jax.locomotion.config import LocomotionConfig, LocomotionTrainConfig, PPOConfig
+from vln_jax.sim_jit import sim_jit
 from vln_jax.world import physics, robot
 
 DEFAULT_POLICY = "data/policies/go2_joystick/policy.npz"
@@ -269,7 +270,7 @@ def contact_window(blocked: jax.Array, since_prev: jax.Array, recover: int) -> t
 def make_reset(env: E.JoystickEnv):
     """jitted (key, modes [B] int32 in 0..4) -> (Carry, EnvBatch) via ``env.reset``."""
 
-    @jax.jit
+    @sim_jit
     def reset(key: jax.Array, modes: jax.Array) -> tuple[Carry, EnvBatch]:
         b = modes.shape[0]
         k_env, k_run = jax.random.split(key)
@@ -348,7 +349,7 @@ def make_rollout(env: E.JoystickEnv, warmup_steps: int = 0, recover_steps: int |
         )  # [B]
         return jnp.where(batch.steered, jnp.where(ahead, 1, 0), idx).astype(jnp.int32)
 
-    @functools.partial(jax.jit, static_argnames=("n_steps", "use_policy"))
+    @functools.partial(sim_jit, static_argnames=("n_steps", "use_policy"))
     def rollout(params, carry: Carry, batch: EnvBatch, n_steps: int, use_policy: bool = True):
         def body(c: Carry, _: None) -> tuple[Carry, None]:
             key, k_sw = jax.random.split(c.key)
