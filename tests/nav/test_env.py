@@ -108,7 +108,9 @@ def test_batched_step_equals_single(setup):
     # closed-loop rollout, tests/eval/test_closed_loop.py; compiling it here costs ~18 s)
     singles = [reset(scene, fields, 1, st) for st in starts]
     sb = jax.tree.map(lambda *x: jnp.stack(x), *singles)
-    sb = jax.vmap(lambda s: step(s, jnp.int32(FORWARD)))(sb)
+    # sim_jit around the vmap: the batched step is compiled with the simulation programs' options
+    # (an eager vmap of the jitted step would compile it as a plain nested jax.jit)
+    sb = sim_jit(jax.vmap(lambda s: step(s, jnp.int32(FORWARD))))(sb)
     for i, st in enumerate(starts):
         s1 = step(reset(scene, fields, 1, st), jnp.int32(FORWARD))
         assert bool(sb.done[i]) == bool(s1.done) and bool(sb.success[i]) == bool(s1.success)
