@@ -19,7 +19,9 @@ T = 4
 
 @pytest.fixture(scope="module")
 def model():
-    params = jax.jit(nav.init, static_argnums=1)(jax.random.PRNGKey(0), CFG)
+    # eager init (typed key): op by op, the programs every file's eager small-preset init shares
+    # in the compilation cache (a jitted init was a ~10 s compile of this file's own)
+    params = nav.init(jax.random.key(0), CFG)
     apply = jax.jit(functools.partial(nav.apply, cfg=CFG, return_attention=True))
     return params, apply
 
@@ -142,7 +144,7 @@ def test_it_learns_two_episodes():
     episodes."""
     from vln_jax.train.loop import train_step
 
-    params = jax.jit(nav.init, static_argnums=1)(jax.random.PRNGKey(1), CFG)
+    params = nav.init(jax.random.key(1), CFG)
     b, mesh = two_episode_batch((5, 6))
     params, state = replicated_state(params, mesh)
     first = None
@@ -182,7 +184,7 @@ def test_mixed_precision_bf16_close_to_fp32():
     from vln_jax.train.loop import train_step
 
     cfg16 = dataclasses.replace(CFG, compute_dtype="bfloat16")
-    params = jax.jit(nav.init, static_argnums=1)(jax.random.PRNGKey(3), CFG)
+    params = nav.init(jax.random.key(3), CFG)
     b, mesh = two_episode_batch((8, 9))
     key = jax.random.key(4)
     p32, _, s32 = train_step(*replicated_state(params, mesh), b, key, CFG, OCFG)
