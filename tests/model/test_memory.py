@@ -209,8 +209,10 @@ def episode(seed, t=T):
 
 @pytest.fixture(scope="module")
 def both_params():
-    """(plain small-preset params, combined-memory params) from the same key, one compile."""
-    return jax.jit(lambda k: (nav.init(k, BASE), nav.init(k, cfg_for("combined"))))(jax.random.PRNGKey(0))
+    """(plain small-preset params, combined-memory params) from the same key, initialised eagerly:
+    op by op, the programs of every file's eager small-preset init in the compilation cache (a
+    jitted init of both was a ~12 s compile of this file's own)."""
+    return nav.init(jax.random.key(0), BASE), nav.init(jax.random.key(0), cfg_for("combined"))
 
 
 @pytest.fixture(scope="module")
