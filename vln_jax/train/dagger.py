@@ -131,6 +131,7 @@ from vln_jax.model import navigator
 from vln_jax.model.navigator import NavigatorConfig
 from vln_jax.model.nn import decay_mask
 from vln_jax.nav import env as nav
+from vln_jax.sim_jit import sim_jit
 from vln_jax.nav import expert
 from vln_jax.train import checkpoint, optim
 from vln_jax.train import data as data_mod
@@ -347,7 +348,7 @@ def make_mixture_rollout(env: nav.NavEnv, ncfg: NavigatorConfig, ecfg: expert.Ex
 
     batched = jax.vmap(one, in_axes=(None, 0, None, 0))
 
-    @jax.jit
+    @sim_jit  # physics + rendering: the simulation programs' CPU options (as closed_loop.make_rollout)
     def run(params, episodes: EpisodeInputs, beta, key: jax.Array) -> Rollout:  # noqa: ANN001
         b = episodes.start.shape[0]
         success, distance, rec = batched(params, episodes, jnp.asarray(beta, jnp.float32), jax.random.split(key, b))
@@ -832,7 +833,7 @@ def phase_rollout(env: nav.NavEnv, ncfg: NavigatorConfig, ecfg: expert.ExpertCon
     rollout = make_mixture_rollout(env, ncfg, ecfg, decisions, student, temperature, matmul_precision)
     a = ncfg.num_actions
 
-    @jax.jit
+    @sim_jit
     def roll(params, pool, beta, iteration, key):  # noqa: ANN001, ANN202
         k_pick, k_roll = jax.random.split(key)
         eps, idx = pick(pool, k_pick)
