@@ -131,8 +131,8 @@ from vln_jax.model import navigator
 from vln_jax.model.navigator import NavigatorConfig
 from vln_jax.model.nn import decay_mask
 from vln_jax.nav import env as nav
-from vln_jax.sim_jit import sim_jit
 from vln_jax.nav import expert
+from vln_jax.sim_jit import sim_jit
 from vln_jax.train import checkpoint, optim
 from vln_jax.train import data as data_mod
 from vln_jax.train.checkpoint import CheckpointError
