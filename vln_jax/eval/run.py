@@ -332,12 +332,13 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
     """Run the evaluation ``ecfg``; returns the results dict (also written to ``ecfg.out``)."""
     t_start = time.perf_counter()
     phases_s: dict[str, float] = {}  # wall seconds per part of the evaluation (results timing.phases_s)
-    lap_t = [t_start]
+    last_lap = t_start
 
     def lap(name: str) -> None:  # the seconds since the previous lap go to phases_s[name]
+        nonlocal last_lap
         now = time.perf_counter()
-        phases_s[name] = phases_s.get(name, 0.0) + now - lap_t[0]
-        lap_t[0] = now
+        phases_s[name] = phases_s.get(name, 0.0) + now - last_lap
+        last_lap = now
     # ---- cheap checks first: dataset manifest, split vs task, checkpoint config -------------
     try:
         manifest = S.load_manifest(ecfg.data)
@@ -501,8 +502,10 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
     # compile: ~1-2 min on a GPU) runs on the first episodes after the metrics
     want_att = ecfg.agent == "navigator" and ecfg.videos > 0
     att_bytes = 4 * b * n_dec * sum(int(np.prod(sh)) for sh in agent.attention_shape)  # recorded per batch
-    inline_att = want_att and att_bytes <= ATTENTION_INLINE_BYTES
-    att_rows = min(ecfg.videos, b) if inline_att else None
+    n_att = min(ecfg.videos, n)  # the episodes with an attention plot: 0 .. n_att - 1
+    # inline only when the first batch holds them all (--videos above --batch: the second rollout)
+    inline_att = want_att and n_att <= b and att_bytes <= ATTENTION_INLINE_BYTES
+    att_rows = n_att if inline_att else None
     att_recs: dict[str, Any] = {}
 
     def build():  # noqa: ANN202
@@ -527,7 +530,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
                 if first_s is None:
                     first_s = time.perf_counter() - t0
                 if inline_att and bi == 0:
-                    att_recs[mount] = jax.tree.map(lambda x: x[: min(ecfg.videos, n)], sl.recs)
+                    att_recs[mount] = jax.tree.map(lambda x: x[:n_att], sl.recs)
                 res = _results(sl, gt_len[idx])
                 sub = np.concatenate([np.zeros((len(idx), 1), np.int64), np.asarray(sl.recs.subtask)], axis=1)
                 for j in range(real):
@@ -600,7 +603,7 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
             files["videos"].append(os.path.relpath(p, ecfg.out))
     lap("figures")  # metrics, maps, videos
     if want_att:
-        k = min(ecfg.videos, n)
+        k = n_att
         inv = {v: t for t, v in tok.vocab.items()}
         for mount in mounts:
             if mount in att_recs:
