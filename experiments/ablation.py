@@ -4,7 +4,7 @@
         [--rows baseline,dagger,short_long,topological,combined] [--train-episodes 869]
         [--eval-episodes 1000] [--preset small|paper] [--world paper|small] [--iterations 300]
         [--batch-size 16] [--t-buckets 1] [--lr LR] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
-        [--dagger-train-steps 8] [--gen-batch 1024] [--eval-batch 256] [--train-houses 64]
+        [--dagger-train-steps 8] [--dagger-buffer 256] [--dagger-ckpt-every 3] [--gen-batch 1024] [--eval-batch 256] [--train-houses 64]
         [--eval-houses 16] [--bank-episodes 256] [--policy auto|standing|PATH]
         [--matmul-precision highest|tensorfloat32|default] [--allow-collapsed] [--dry-run]
         [-- generate_dataset config overrides, e.g. task.max_distance=2.5]
@@ -124,6 +124,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--dagger-rollout-batch", type=int, default=64)
     ap.add_argument("--dagger-train-steps", type=int, default=8)
     ap.add_argument("--dagger-buffer", type=int, default=256, help="DAgger aggregation buffer (episodes)")
+    ap.add_argument("--dagger-ckpt-every", type=int, default=3,
+                    help="DAgger checkpoint (params, optimiser, buffer) every this many iterations, so a "
+                         "cut step resumes there (0: only at the end and on SIGTERM)")
     ap.add_argument("--gen-batch", type=int, default=1024)
     ap.add_argument("--eval-batch", type=int, default=256)
     ap.add_argument("--train-houses", type=int, default=64)
@@ -150,6 +153,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
               "train_houses", "eval_houses", "bank_episodes"):
         if getattr(args, k) < 1:
             raise SystemExit(f"error: --{k.replace('_', '-')}={getattr(args, k)}: must be an integer >= 1")
+    if args.dagger_ckpt_every < 0:
+        raise SystemExit(f"error: --dagger-ckpt-every={args.dagger_ckpt_every}: must be an integer >= 0")
     if args.t_buckets > 64:
         raise SystemExit(f"error: --t-buckets={args.t_buckets}: must be an integer in [1, 64]")
     args.work = args.work or os.path.join(args.out, "work")
@@ -194,6 +199,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
                     "--iterations", str(args.dagger_iterations),
                     "--rollout-batch", str(args.dagger_rollout_batch), "--train-steps", str(args.dagger_train_steps),
                     "--buffer-capacity", str(args.dagger_buffer), "--batch-size", str(args.batch_size),
+                    "--ckpt-every", str(args.dagger_ckpt_every),
                     *lr, *mp, "--no-progress"), clear=final, keep=final))
             ev = ["experiments.evaluate", "--checkpoint", final, "--data", eval_d, "--split", EVAL_SPLIT[task],
                   "--episodes", str(args.eval_episodes), "--batch", str(args.eval_batch), "--policy", args.policy,

@@ -31,6 +31,7 @@ def test_plan_rows_and_dependencies(tmp_path):
     d = st["r2r.dagger.dagger"]
     assert flag(d, "--init") == os.path.join(out, "work", "r2r.baseline.tf", "checkpoints", "best")
     assert d.clear == d.keep == flag(d, "--out") and flag(d, "--schedule") == "dagger"
+    assert flag(d, "--ckpt-every") == "3"  # a cut DAgger step resumes from its last checkpoint
     assert flag(st["r2r.dagger.eval"], "--checkpoint") == flag(d, "--out")
     assert flag(st["r2r.short_long.train"], "--memory") == "short_long"
     assert flag(st["r2r.combined.train"], "--memory") == "combined"
@@ -72,6 +73,7 @@ def test_matmul_precision_reaches_the_navigator_steps_only(tmp_path):
     (["--rows", "baseline,memory"], "--rows"),
     (["--tasks", "vln"], "--tasks"),
     (["--iterations", "0"], "--iterations=0"),
+    (["--dagger-ckpt-every", "-1"], "--dagger-ckpt-every=-1"),
 ])
 def test_bad_flags_name_the_flag(tmp_path, argv, msg, capsys):
     with pytest.raises(SystemExit) as e:

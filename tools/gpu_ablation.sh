@@ -13,9 +13,14 @@
 # resumes there) and are tarred to OUT/abl.tgz after the timeout, so a cut run still returns what
 # it finished ($OUT returns only a few files; the tarball is one).
 # A step still running at TIMEOUT_S gets SIGTERM (training and DAgger checkpoint and stop; an
-# evaluation cannot stop inside its compiled rollout), and SIGKILL KILL_S [20] s later, so the
+# evaluation cannot stop inside its compiled rollout), and SIGKILL KILL_S [60] s later, so the
 # tarball is always written: keep TIMEOUT_S + KILL_S + ~40 s (install, tar) under the call's
-# limit. Session 34 lost a call's results to a plain `timeout` waiting on an evaluation.
+# limit (TIMEOUT_S <= 500 in a 600-s call). Session 34 lost a call's results to a plain `timeout`
+# waiting on an evaluation; in session 35 a DAgger step stopping on SIGTERM (finish the phase,
+# ~25 s, then write a checkpoint with its 2.5 GiB buffer) was killed at KILL_S = 20 before its
+# checkpoint landed, so KILL_S is 60 and the ablation checkpoints DAgger every 3 iterations.
+# The long-horizon training set generated in session 35 is committed as data/repro/lh869/train_869
+# and copied in like the r2r sets (its evaluation set is generated here).
 # The carry is capped at 64 MiB: with four rows in abl_rows, move .whl/mujoco_studio-*.whl and
 # .whl/pyopengl-*.whl aside for the call (nothing run here imports them; NOTES.md, session 33).
 set -u
@@ -31,7 +36,11 @@ case ",$TASKS," in *,r2r,*)
   [ -d "$WORK/r2r_train" ] || cp -r data/repro/r869/train_869 "$WORK/r2r_train"
   [ -d "$WORK/r2r_eval" ] || cp -r data/repro/r869/unseen_1000 "$WORK/r2r_eval" ;;
 esac
-timeout -k "${KILL_S:-20}" "$TIMEOUT_S" python -m experiments.ablation --out "$RUN" --work "$WORK" --tasks "$TASKS" \
+case ",$TASKS," in *,long_horizon,*)
+  [ -d "$WORK/long_horizon_train" ] || [ ! -d data/repro/lh869/train_869 ] \
+    || cp -r data/repro/lh869/train_869 "$WORK/long_horizon_train" ;;
+esac
+timeout -k "${KILL_S:-60}" "$TIMEOUT_S" python -m experiments.ablation --out "$RUN" --work "$WORK" --tasks "$TASKS" \
   --rows "$ROWS" --preset small --world paper --train-episodes 869 \
   --eval-episodes "${EVAL_EPISODES:-1000}" --train-houses 64 --eval-houses 16 \
   --eval-batch "${EVAL_BATCH:-1024}" --matmul-precision tensorfloat32 --t-buckets 3 \
