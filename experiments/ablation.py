@@ -4,7 +4,8 @@
         [--rows baseline,dagger,short_long,topological,combined] [--train-episodes 869]
         [--eval-episodes 1000] [--preset small|paper] [--world paper|small] [--iterations 300]
         [--batch-size 16] [--t-buckets 1] [--lr LR] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
-        [--dagger-train-steps 8] [--dagger-buffer 256] [--dagger-ckpt-every 3] [--gen-batch 1024] [--eval-batch 256] [--train-houses 64]
+        [--dagger-train-steps 8] [--dagger-buffer 256] [--dagger-ckpt-every 3]
+        [--dagger-frame-dtype float32|bfloat16] [--gen-batch 1024] [--eval-batch 256] [--train-houses 64]
         [--eval-houses 16] [--bank-episodes 256] [--policy auto|standing|PATH]
         [--matmul-precision highest|tensorfloat32|default] [--allow-collapsed] [--dry-run]
         [-- generate_dataset config overrides, e.g. task.max_distance=2.5]
@@ -127,6 +128,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--dagger-ckpt-every", type=int, default=3,
                     help="DAgger checkpoint (params, optimiser, buffer) every this many iterations, so a "
                          "cut step resumes there (0: only at the end and on SIGTERM)")
+    ap.add_argument("--dagger-frame-dtype", default="float32", choices=("float32", "bfloat16"),
+                    help="storage dtype of the DAgger buffer's frames (bfloat16 halves its memory and "
+                         "checkpoints; the default float32 adds no flag to the step)")
     ap.add_argument("--gen-batch", type=int, default=1024)
     ap.add_argument("--eval-batch", type=int, default=256)
     ap.add_argument("--train-houses", type=int, default=64)
@@ -200,6 +204,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
                     "--rollout-batch", str(args.dagger_rollout_batch), "--train-steps", str(args.dagger_train_steps),
                     "--buffer-capacity", str(args.dagger_buffer), "--batch-size", str(args.batch_size),
                     "--ckpt-every", str(args.dagger_ckpt_every),
+                    *(["--frame-dtype", args.dagger_frame_dtype] if args.dagger_frame_dtype != "float32" else []),
                     *lr, *mp, "--no-progress"), clear=final, keep=final))
             ev = ["experiments.evaluate", "--checkpoint", final, "--data", eval_d, "--split", EVAL_SPLIT[task],
                   "--episodes", str(args.eval_episodes), "--batch", str(args.eval_batch), "--policy", args.policy,

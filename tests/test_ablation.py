@@ -32,6 +32,9 @@ def test_plan_rows_and_dependencies(tmp_path):
     assert flag(d, "--init") == os.path.join(out, "work", "r2r.baseline.tf", "checkpoints", "best")
     assert d.clear == d.keep == flag(d, "--out") and flag(d, "--schedule") == "dagger"
     assert flag(d, "--ckpt-every") == "3"  # a cut DAgger step resumes from its last checkpoint
+    assert "--frame-dtype" not in d.argv  # float32 frames: the DaggerConfig default, no flag
+    half = steps_of(["--out", out, "--tasks", "r2r", "--rows", "dagger", "--dagger-frame-dtype", "bfloat16"])
+    assert flag(half["r2r.dagger.dagger"], "--frame-dtype") == "bfloat16"
     assert flag(st["r2r.dagger.eval"], "--checkpoint") == flag(d, "--out")
     assert flag(st["r2r.short_long.train"], "--memory") == "short_long"
     assert flag(st["r2r.combined.train"], "--memory") == "combined"

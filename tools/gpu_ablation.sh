@@ -6,7 +6,8 @@
 # e.g. ROWS=baseline,short_long,topological (evaluation only), then dagger / combined (DAgger +
 # evaluation) in later calls. env: ADOPT [abl_rows/adopt.json] (carry [".whl", "abl_rows"];
 # "" trains every row here), WORK [/tmp/abl/work], RUN [/tmp/abl/out] (the ablation's --out),
-# EVAL_EPISODES [1000], EVAL_BATCH [1024], DRY [""; "1": print the steps only], TASKS [r2r;
+# EVAL_EPISODES [1000], EVAL_BATCH [1024], DRY [""; "1": print the steps only], EXTRA [more
+# ablation flags, word-split, e.g. "--dagger-rollout-batch 256 --dagger-train-steps 24"], TASKS [r2r;
 # "long_horizon" or "r2r,long_horizon": the long-horizon sets are generated here (seeds 0 / 1, as
 # the r2r ones were) and come back as OUT/lh_data.tgz, to commit beside data/repro/r869].
 # The table, eval reports, step markers and logs stay in RUN (a later call on the warm machine
@@ -44,7 +45,7 @@ timeout -k "${KILL_S:-60}" "$TIMEOUT_S" python -m experiments.ablation --out "$R
   --rows "$ROWS" --preset small --world paper --train-episodes 869 \
   --eval-episodes "${EVAL_EPISODES:-1000}" --train-houses 64 --eval-houses 16 \
   --eval-batch "${EVAL_BATCH:-1024}" --matmul-precision tensorfloat32 --t-buckets 3 \
-  ${ADOPT:+--adopt "$ADOPT"} ${DRY:+--dry-run} > "$RUN/ablation.log" 2>&1
+  ${ADOPT:+--adopt "$ADOPT"} ${DRY:+--dry-run} ${EXTRA:-} > "$RUN/ablation.log" 2>&1
 echo "ablation rc=$?"
 # DAgger runs live in WORK, and their checkpoints hold the 2.5 GiB buffer: their logs and a
 # params-only copy of the newest checkpoint as checkpoints/best (manifest, params, config: enough
