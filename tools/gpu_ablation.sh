@@ -64,8 +64,24 @@ for d in "$WORK"/*.dagger; do
     echo "$(basename "$c")" > "$DAG/$(basename "$d")/checkpoints/best/FROM"
   fi
 done
+# Teacher-forced runs trained here (finished, not adopted) come back the same way, as
+# tf_copy/<task>.<row>.tf/ (logs, config, vocab, params-only checkpoints/best): a later session
+# puts them in abl_rows and adopts them (adopt.json "seconds": the step marker's, "where": this
+# GPU), so a run trained in one session's call is not trained again in the next.
+TFC=$RUN/../tf_copy
+rm -rf "$TFC"
+for m in "$RUN"/steps/*.train.json; do
+  [ -f "$m" ] && ! grep -q '"adopted"' "$m" || continue
+  n=$(basename "$m" .train.json); d=$WORK/$n.tf
+  [ -f "$d/checkpoints/best/params.safetensors" ] || continue
+  mkdir -p "$TFC/$n.tf/checkpoints/best"
+  cp "$d"/{log.jsonl,config.json,loss.png,actions.png,confusion.json,vocab.txt} "$TFC/$n.tf/" 2>/dev/null
+  cp "$d"/checkpoints/best/{manifest.json,params.safetensors,config.json} "$TFC/$n.tf/checkpoints/best/"
+  cp "$m" "$TFC/$n.tf/step_marker.json"
+done
 tar czf "$OUT/abl.tgz" -C "$(dirname "$RUN")" "$(basename "$RUN")" \
-  $( [ -d "$DAG" ] && echo "-C $(dirname "$DAG") $(basename "$DAG")")
+  $( [ -d "$DAG" ] && echo "-C $(dirname "$DAG") $(basename "$DAG")") \
+  $( [ -d "$TFC" ] && echo "-C $(dirname "$TFC") $(basename "$TFC")")
 LH=$(cd "$WORK" && ls -d long_horizon_train long_horizon_eval 2>/dev/null)
 [ -n "$LH" ] && tar czf "$OUT/lh_data.tgz" -C "$WORK" $LH && ls -la "$OUT/lh_data.tgz"
 tail -30 "$RUN/ablation.log"
