@@ -9,7 +9,7 @@
 # EVAL_EPISODES [1000], EVAL_BATCH [1024], DRY [""; "1": print the steps only], EXTRA [more
 # ablation flags, word-split, e.g. "--dagger-rollout-batch 256 --dagger-train-steps 24"], TASKS [r2r;
 # "long_horizon" or "r2r,long_horizon": the long-horizon sets are generated here (seeds 0 / 1, as
-# the r2r ones were) and come back as OUT/lh_data.tgz, to commit beside data/repro/r869].
+# the r2r ones were) and come back as OUT/lh_data.tgz, to commit as data/repro/lh869/<set>.tgz].
 # The table, eval reports, step markers and logs stay in RUN (a later call on the warm machine
 # resumes there) and are tarred to OUT/abl.tgz after the timeout, so a cut run still returns what
 # it finished ($OUT returns only a few files; the tarball is one).
@@ -20,8 +20,8 @@
 # waiting on an evaluation; in session 35 a DAgger step stopping on SIGTERM (finish the phase,
 # ~25 s, then write a checkpoint with its 2.5 GiB buffer) was killed at KILL_S = 20 before its
 # checkpoint landed, so KILL_S is 60 and the ablation checkpoints DAgger every 3 iterations.
-# The long-horizon training set generated in session 35 is committed as data/repro/lh869/train_869
-# and copied in like the r2r sets (its evaluation set is generated here).
+# The long-horizon training set generated in session 35 is committed as
+# data/repro/lh869/train_869.tgz and unpacked into WORK (its evaluation set is generated here).
 # The carry is capped at 64 MiB: with four rows in abl_rows, move .whl/mujoco_studio-*.whl and
 # .whl/pyopengl-*.whl aside for the call (nothing run here imports them; NOTES.md, session 33).
 set -u
@@ -37,9 +37,17 @@ case ",$TASKS," in *,r2r,*)
   [ -d "$WORK/r2r_train" ] || cp -r data/repro/r869/train_869 "$WORK/r2r_train"
   [ -d "$WORK/r2r_eval" ] || cp -r data/repro/r869/unseen_1000 "$WORK/r2r_eval" ;;
 esac
+# the long-horizon sets are committed as tarballs (data/repro/lh869/<set>.tgz holding <set>/;
+# compressed, as the carry's 64 MiB cap counts the tree's bytes): train_869 -> long_horizon_train,
+# eval_1000 -> long_horizon_eval (until it is committed, generated here)
+unpack_lh() {  # unpack_lh SET DEST
+  [ -d "$WORK/$2" ] || [ ! -f "data/repro/lh869/$1.tgz" ] && return 0
+  rm -rf "$WORK/.unpack" && mkdir -p "$WORK/.unpack" && tar xzf "data/repro/lh869/$1.tgz" -C "$WORK/.unpack" \
+    && mv "$WORK/.unpack/$1" "$WORK/$2" && rm -rf "$WORK/.unpack"
+}
 case ",$TASKS," in *,long_horizon,*)
-  [ -d "$WORK/long_horizon_train" ] || [ ! -d data/repro/lh869/train_869 ] \
-    || cp -r data/repro/lh869/train_869 "$WORK/long_horizon_train" ;;
+  unpack_lh train_869 long_horizon_train
+  unpack_lh eval_1000 long_horizon_eval ;;
 esac
 timeout -k "${KILL_S:-60}" "$TIMEOUT_S" python -m experiments.ablation --out "$RUN" --work "$WORK" --tasks "$TASKS" \
   --rows "$ROWS" --preset small --world paper --train-episodes 869 \
@@ -82,6 +90,8 @@ done
 tar czf "$OUT/abl.tgz" -C "$(dirname "$RUN")" "$(basename "$RUN")" \
   $( [ -d "$DAG" ] && echo "-C $(dirname "$DAG") $(basename "$DAG")") \
   $( [ -d "$TFC" ] && echo "-C $(dirname "$TFC") $(basename "$TFC")")
-LH=$(cd "$WORK" && ls -d long_horizon_train long_horizon_eval 2>/dev/null)
+# the generated long-horizon sets not committed yet (train_869 / eval_1000 in data/repro/lh869)
+LH=$( [ -f data/repro/lh869/train_869.tgz ] || echo long_horizon_train; [ -f data/repro/lh869/eval_1000.tgz ] || echo long_horizon_eval)
+LH=$(cd "$WORK" && ls -d $LH 2>/dev/null)
 [ -n "$LH" ] && tar czf "$OUT/lh_data.tgz" -C "$WORK" $LH && ls -la "$OUT/lh_data.tgz"
 tail -30 "$RUN/ablation.log"
