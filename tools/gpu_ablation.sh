@@ -92,6 +92,6 @@ tar czf "$OUT/abl.tgz" -C "$(dirname "$RUN")" "$(basename "$RUN")" \
   $( [ -d "$TFC" ] && echo "-C $(dirname "$TFC") $(basename "$TFC")")
 # the generated long-horizon sets not committed yet (train_869 / eval_1000 in data/repro/lh869)
 LH=$( [ -f data/repro/lh869/train_869.tgz ] || echo long_horizon_train; [ -f data/repro/lh869/eval_1000.tgz ] || echo long_horizon_eval)
-LH=$(cd "$WORK" && ls -d $LH 2>/dev/null)
+[ -n "$LH" ] && LH=$(cd "$WORK" && ls -d $LH 2>/dev/null)  # (ls -d with no names would list ".")
 [ -n "$LH" ] && tar czf "$OUT/lh_data.tgz" -C "$WORK" $LH && ls -la "$OUT/lh_data.tgz"
 tail -30 "$RUN/ablation.log"
