@@ -14,6 +14,7 @@ Writes into ``out_dir``:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -28,6 +29,8 @@ from vln_jax.locomotion import env as env_lib
 from vln_jax.locomotion import policy as policy_lib
 from vln_jax.locomotion import symmetry
 from vln_jax.locomotion.config import REWARD_TERMS, LocomotionTrainConfig, save_json, to_dict
+from vln_jax.sim_jit import compiler_options as sim_compiler_options
+from vln_jax.sim_jit import sim_jit
 
 
 def network_factory(cfg: LocomotionTrainConfig):  # noqa: ANN201
@@ -213,6 +216,8 @@ def _patch_brax_evaluator() -> None:
 
         @staticmethod
         def jit(fun, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN205
+            if not args and getattr(fun, "__name__", "") == "generate_eval_unroll":
+                return sim_jit(fun, **kwargs)  # an MJX rollout: the simulation compile options
             if args or kwargs or getattr(fun, "__name__", "") != "reset":
                 return jax.jit(fun, *args, **kwargs)
 
@@ -232,6 +237,72 @@ def _patch_brax_evaluator() -> None:
             acting.jax = real
 
     acting.Evaluator.__init__ = init_without_reset_compile
+
+
+def _sim_pmap(fun, **kwargs):  # noqa: ANN001, ANN003, ANN202
+    """``jax.pmap(fun, **kwargs)`` compiled with sim_jit's CPU options (``sim_jit.compiler_options``).
+
+    jax.pmap takes no compile options. In jax 0.10 it is a ``jit`` of a ``shard_map``, built at
+    the first call by ``jax._src.pmap`` through its ``api.jit``; during each call that ``api`` is
+    swapped for one whose ``jit`` adds the options. Where that internal is missing (another jax),
+    or without options (GPU), this is plain ``jax.pmap``."""
+    import jax
+    from jax._src import pmap as pmap_impl
+
+    pmapped = jax.pmap(fun, **kwargs)
+    options = sim_compiler_options()
+    api = getattr(pmap_impl, "api", None)
+    if options is None or not hasattr(api, "jit") or not hasattr(pmap_impl, "_cached_shard_map"):
+        return pmapped
+
+    class _Api:
+        def __getattr__(self, name):  # noqa: ANN001, ANN204
+            return getattr(api, name)
+
+        @staticmethod
+        def jit(f, *args, **kw):  # noqa: ANN001, ANN002, ANN003, ANN205
+            return api.jit(f, *args, compiler_options=options, **kw)
+
+    @functools.wraps(fun)
+    def call(*args, **kw):  # noqa: ANN002, ANN003, ANN202
+        real, pmap_impl.api = pmap_impl.api, _Api()
+        try:
+            return pmapped(*args, **kw)
+        finally:
+            pmap_impl.api = real
+
+    return call
+
+
+class _PpoJaxShim:
+    """``jax`` as brax's ppo.train sees it: its training epoch (an MJX unroll plus the SGD steps)
+    is pmapped with the simulation compile options (``_sim_pmap``); everything else is jax. The
+    env reset keeps the default options (legacy emitters compiled it slower: 9 -> 16 s)."""
+
+    def __getattr__(self, name):  # noqa: ANN001, ANN204
+        import jax
+
+        return getattr(jax, name)
+
+    @staticmethod
+    def pmap(fun, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN205
+        import jax
+
+        if not args and getattr(fun, "__name__", "") == "training_epoch":
+            return _sim_pmap(fun, **kwargs)
+        return jax.pmap(fun, *args, **kwargs)
+
+
+@contextlib.contextmanager
+def _ppo_sim_programs():  # noqa: ANN202
+    """During ``ppo.train``: its training epoch compiled with the simulation options."""
+    from brax.training.agents.ppo import train as ppo
+
+    real, ppo.jax = ppo.jax, _PpoJaxShim()
+    try:
+        yield
+    finally:
+        ppo.jax = real
 
 
 def train(cfg: LocomotionTrainConfig, out_dir: str, progress: bool = True,
@@ -327,12 +398,13 @@ def train(cfg: LocomotionTrainConfig, out_dir: str, progress: bool = True,
     if resume_from is not None:
         template = ppo_train(num_timesteps=0)[1]  # brax returns its initial params at 0 steps
         restore, offset[0] = load_train_state(resume_from, template)
-    _, params, _ = ppo_train(
-        num_timesteps=p.num_timesteps,
-        progress_fn=progress_fn,
-        policy_params_fn=save_fn,
-        restore_params=restore,
-    )
+    with _ppo_sim_programs():
+        _, params, _ = ppo_train(
+            num_timesteps=p.num_timesteps,
+            progress_fn=progress_fn,
+            policy_params_fn=save_fn,
+            restore_params=restore,
+        )
     save_fn(last.get("steps", p.num_timesteps), None, params)
     if bar is not None:
         bar.n = cfg.ppo.num_timesteps
