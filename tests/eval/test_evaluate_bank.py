@@ -29,7 +29,7 @@ def test_chunked_bank_equals_bank_from_episodes(data):
     ncfg = dataclasses.replace(navigator.preset("small"), memory="short_long")
     params = navigator.init(jax.random.key(1), ncfg)
     tok = Tokenizer.from_vocab(os.path.join(data, S.VOCAB))
-    bank, info = B.bank_from_dataset(params, ncfg, tok, data, episodes=5, capacity=64, chunk=2)
+    bank, info = B.bank_from_dataset(params, ncfg, tok, data, episodes=5, capacity=64, chunk=3)
     ds = shard_data.load_native(data)
     sub = dataclasses.replace(ds, episodes=ds.episodes[:5])
     t_max = max(shard_data.fed_rows(e) for e in sub.episodes)
