@@ -247,12 +247,17 @@ def _sim_pmap(fun, **kwargs):  # noqa: ANN001, ANN003, ANN202
     swapped for one whose ``jit`` adds the options. Where that internal is missing (another jax),
     or without options (GPU), this is plain ``jax.pmap``."""
     import jax
-    from jax._src import pmap as pmap_impl
 
     pmapped = jax.pmap(fun, **kwargs)
     options = sim_compiler_options()
+    if options is None:  # GPU: nothing to add, and no jax internals touched
+        return pmapped
+    try:
+        from jax._src import pmap as pmap_impl
+    except ImportError:  # another jax: plain pmap
+        return pmapped
     api = getattr(pmap_impl, "api", None)
-    if options is None or not hasattr(api, "jit") or not hasattr(pmap_impl, "_cached_shard_map"):
+    if not hasattr(api, "jit") or not hasattr(pmap_impl, "_cached_shard_map"):
         return pmapped
 
     class _Api:
