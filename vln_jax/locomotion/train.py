@@ -150,7 +150,7 @@ def load_train_state(path: str, template: Any) -> tuple[Any, int]:
         a = arrays[name]
         if a.shape != np.shape(v):
             raise ValueError(f"{path}: leaf {name} has shape {a.shape}, this config needs {np.shape(v)}")
-        out.append(a.astype(v.dtype if isinstance(v, jax.ShapeDtypeStruct) else np.asarray(v).dtype))
+        out.append(a.astype(np.asarray(v).dtype))
     return jax.tree_util.tree_unflatten(treedef, out), int(arrays.get("__env_steps__", 0))
 
 
@@ -318,7 +318,6 @@ def train(cfg: LocomotionTrainConfig, out_dir: str, progress: bool = True,
     run starts from its normaliser, policy and value params (brax ``restore_params``) and counts
     env steps on from the steps it had (``steps_total`` in the log, ``env_steps`` in the
     policy's meta). ``cfg.ppo.num_timesteps`` is the number of new steps."""
-    import jax
     from brax.training.agents.ppo import train as ppo
 
     _patch_jax_for_brax()
@@ -402,9 +401,7 @@ def train(cfg: LocomotionTrainConfig, out_dir: str, progress: bool = True,
     ppo_train = functools.partial(ppo.train, **ppo_kwargs(cfg, env))
     restore = None
     if resume_from is not None:
-        # brax returns its initial params at 0 steps; only their tree, shapes and dtypes are
-        # used, so traced (jax.eval_shape), not run: no compile or run of the env reset
-        template = jax.eval_shape(lambda: ppo_train(num_timesteps=0)[1])
+        template = ppo_train(num_timesteps=0)[1]  # brax returns its initial params at 0 steps
         restore, offset[0] = load_train_state(resume_from, template)
     with _ppo_sim_programs():
         _, params, _ = ppo_train(
