@@ -59,18 +59,19 @@ echo "ablation rc=$?"
 # params-only copy of the newest checkpoint as checkpoints/best (manifest, params, config: enough
 # for `evaluate --checkpoint dagger_copy/<run>`, not to resume; checkpoint.verify(opt_state=False);
 # FROM names the step folder) come back too, under dagger_copy/<run>/
+copy_run() {  # copy_run RUN_DIR DEST [CKPT_DIR]: the run's logs, and CKPT_DIR as a params-only DEST/checkpoints/best
+  mkdir -p "$2"
+  cp "$1"/{log.jsonl,config.json,loss.png,actions.png,confusion.json,vocab.txt} "$2/" 2>/dev/null
+  [ -n "${3:-}" ] || return 0
+  mkdir -p "$2/checkpoints/best" && cp "$3"/{manifest.json,params.safetensors,config.json} "$2/checkpoints/best/"
+}
 DAG=$RUN/../dagger_copy
 rm -rf "$DAG"
 for d in "$WORK"/*.dagger; do
   [ -d "$d" ] || continue
   c=$(ls -d "$d"/checkpoints/ckpt_[0-9]* 2>/dev/null | sort | tail -1)
-  mkdir -p "$DAG/$(basename "$d")"
-  cp "$d"/{log.jsonl,config.json,loss.png,vocab.txt} "$DAG/$(basename "$d")/" 2>/dev/null
-  if [ -n "$c" ]; then
-    mkdir -p "$DAG/$(basename "$d")/checkpoints/best"
-    cp "$c"/{manifest.json,params.safetensors,config.json} "$DAG/$(basename "$d")/checkpoints/best/"
-    echo "$(basename "$c")" > "$DAG/$(basename "$d")/checkpoints/best/FROM"
-  fi
+  copy_run "$d" "$DAG/$(basename "$d")" "$c"
+  [ -n "$c" ] && echo "$(basename "$c")" > "$DAG/$(basename "$d")/checkpoints/best/FROM"
 done
 # Teacher-forced runs trained here (finished, not adopted) come back the same way, as
 # tf_copy/<task>.<row>.tf/ (logs, config, vocab, params-only checkpoints/best): a later session
@@ -82,10 +83,7 @@ for m in "$RUN"/steps/*.train.json; do
   [ -f "$m" ] && ! grep -q '"adopted"' "$m" || continue
   n=$(basename "$m" .train.json); d=$WORK/$n.tf
   [ -f "$d/checkpoints/best/params.safetensors" ] || continue
-  mkdir -p "$TFC/$n.tf/checkpoints/best"
-  cp "$d"/{log.jsonl,config.json,loss.png,actions.png,confusion.json,vocab.txt} "$TFC/$n.tf/" 2>/dev/null
-  cp "$d"/checkpoints/best/{manifest.json,params.safetensors,config.json} "$TFC/$n.tf/checkpoints/best/"
-  cp "$m" "$TFC/$n.tf/step_marker.json"
+  copy_run "$d" "$TFC/$n.tf" "$d/checkpoints/best" && cp "$m" "$TFC/$n.tf/step_marker.json"
 done
 tar czf "$OUT/abl.tgz" -C "$(dirname "$RUN")" "$(basename "$RUN")" \
   $( [ -d "$DAG" ] && echo "-C $(dirname "$DAG") $(basename "$DAG")") \
