@@ -6,7 +6,7 @@
 # e.g. ROWS=baseline,short_long,topological (evaluation only), then dagger / combined (DAgger +
 # evaluation) in later calls. env: ADOPT [abl_rows/adopt.json] (carry [".whl", "abl_rows"];
 # "" trains every row here), WORK [/tmp/abl/work], RUN [/tmp/abl/out] (the ablation's --out),
-# EVAL_EPISODES [1000], EVAL_BATCH [1024], DRY [""; "1": print the steps only], EXTRA [more
+# EVAL_EPISODES [1000], EVAL_BATCH [1024], DRY [""; "1": print the steps only], RESUME [see below], EXTRA [more
 # ablation flags, word-split, e.g. "--dagger-rollout-batch 256 --dagger-train-steps 24"], TASKS [r2r;
 # "long_horizon" or "r2r,long_horizon": the long-horizon sets are generated here (seeds 0 / 1, as
 # the r2r ones were) and come back as OUT/lh_data.tgz, to commit as data/repro/lh869/<set>.tgz].
@@ -32,6 +32,16 @@ ADOPT=${ADOPT-abl_rows/adopt.json}
 WORK=${WORK:-/tmp/abl/work}
 RUN=${RUN:-/tmp/abl/out}
 mkdir -p "$WORK" "$OUT" "$RUN"
+# RESUME=DIR (carried, e.g. abl_rows/resume): an earlier call's tarball unpacked, whose machine was
+# lost: DIR/out (its RUN: step markers, logs) goes into RUN and DIR/<name>.dagger (its dagger_copy:
+# params-only checkpoints/best, enough for the eval step, not to resume DAgger) into WORK, so a
+# finished DAgger step is not run again on a fresh machine (session 36: the machine was taken back
+# between the combined row's DAgger call and its evaluation call)
+if [ -n "${RESUME:-}" ]; then
+  [ -d "$RESUME/out/steps" ] || { echo "RESUME=$RESUME: no $RESUME/out/steps (an unpacked abl.tgz's out/)"; exit 2; }
+  cp -rn "$RESUME/out/." "$RUN/"
+  for d in "$RESUME"/*.dagger; do [ -d "$d" ] && [ ! -e "$WORK/$(basename "$d")" ] && cp -r "$d" "$WORK/"; done
+fi
 TASKS=${TASKS:-r2r}
 case ",$TASKS," in *,r2r,*)
   [ -d "$WORK/r2r_train" ] || cp -r data/repro/r869/train_869 "$WORK/r2r_train"
