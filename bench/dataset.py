@@ -72,7 +72,8 @@ def bare_physics(gen, decisions: int, reps: int = 2) -> dict:  # noqa: ANN001
     def init(tables, att):
         def one(i):
             scene = jax.tree.map(lambda x: x[att.house[i]], tables.scenes)
-            return _strip(nav.reset(env, scene, tables.fields[att.rows[i]], att.n_subtasks[i], att.start[i]))
+            return _strip(nav.reset(env, scene, tables.fields[att.rows[i]], att.n_subtasks[i], att.start[i],
+                                    with_frame=False))
 
         return jax.vmap(one)(jnp.arange(b))
 
@@ -81,7 +82,8 @@ def bare_physics(gen, decisions: int, reps: int = 2) -> dict:  # noqa: ANN001
         full = st._replace(fields=tables.fields[att.rows])
 
         def dec(s, _):
-            s = jax.vmap(lambda x: _strip(nav.step(env, x._replace(done=jnp.bool_(False)), jnp.int32(FORWARD))))(s)
+            s = jax.vmap(lambda x: _strip(nav.step(env, x._replace(done=jnp.bool_(False)), jnp.int32(FORWARD),
+                                                   with_frame=False)))(s)
             return s._replace(fields=full.fields), None
 
         s, _ = jax.lax.scan(dec, full, None, length=decisions)

@@ -80,7 +80,6 @@ def part_fns(cfg, policy, policy_sha: str, ncfg) -> dict:  # noqa: ANN001
     """The env, the agent and the jitted parts (reset, init, model, physics, render, language),
     built once per (physics, nav, policy, navigator) config: a second run in the same process (a
     --skip-whole call after a whole one, or another batch) reuses their traces."""
-    from vln_jax.data.generate import _strip
     from vln_jax.eval import closed_loop as cl
     from vln_jax.nav import env as nav
     from vln_jax.nav.expert import FORWARD
@@ -98,7 +97,7 @@ def part_fns(cfg, policy, policy_sha: str, ncfg) -> dict:  # noqa: ANN001
             # the navigator's params are arguments (as in the whole rollout), not constants folded in
             "init": jax.jit(jax.vmap(agent.init, in_axes=(None, 0))),
             "model": jax.jit(jax.vmap(lambda p, c, s, k: agent.act(p, c, s, k)[1], in_axes=(None, 0, 0, 0))),
-            "physics": sim_jit(jax.vmap(lambda s: _strip(nav.step(env, s, jnp.int32(FORWARD))).data.qpos)),
+            "physics": sim_jit(jax.vmap(lambda s: nav.step(env, s, jnp.int32(FORWARD), with_frame=False).data.qpos)),
             "render": sim_jit(jax.vmap(lambda s: nav.observe(env, s.data, s.scene, s.cam_offset))),
             "language": jax.jit(jax.vmap(lambda p, e: agent.init(p, e)[0], in_axes=(None, 0))),
         }

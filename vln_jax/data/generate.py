@@ -496,7 +496,9 @@ def _observe_chunked(scenes: SceneArrays, cp: jax.Array, cq: jax.Array, cam: C.C
 
 def _strip(s: nav.NavState) -> nav.NavState:
     """One env's state without its fields (gathered from the table when needed) and frame (the
-    rollout renders itself), so the loop carries neither and XLA drops the env's own render."""
+    rollout renders itself), so the loop carries neither. The env's reset and step are called
+    with ``with_frame=False`` (their frame, dropped here, was dead code XLA removed: the compiled
+    rollout is the same, and its trace ~1/3 shorter on the CPU)."""
     return s._replace(fields=jnp.zeros((0,), jnp.float32), frame=nav.blank_frame())
 
 
@@ -566,7 +568,7 @@ def make_rollout(world: physics.World, cfg: DatasetConfig, live_progress: bool =
             h = att.house[qi]
             scene = jax.tree.map(lambda x: x[h], tables.scenes)
             fields = tables.fields[att.rows[qi]]  # [NS, G, G]
-            return _strip(nav.reset(reset_env, scene, fields, att.n_subtasks[qi], att.start[qi]))
+            return _strip(nav.reset(reset_env, scene, fields, att.n_subtasks[qi], att.start[qi], with_frame=False))
 
         return jax.vmap(reset_one)(qis)
 
@@ -659,7 +661,7 @@ def make_rollout(world: physics.World, cfg: DatasetConfig, live_progress: bool =
             act = jax.vmap(act_one)(field, free, s.grid_origin, qpos)
             qs = jnp.where(stepping, c.slot, q_n)
             full = s._replace(fields=tables.fields[c.rows])  # [B, NS, G, G]
-            new = jax.vmap(lambda st_, a: _strip(nav.step(env, st_, a)))(full, act)
+            new = jax.vmap(lambda st_, a: _strip(nav.step(env, st_, a, with_frame=False)))(full, act)
             r = r._replace(action=r.action.at[qs, t].set(act.astype(jnp.int8), mode="drop"),
                            collided=r.collided.at[qs, t].set(new.collisions > s.collisions, mode="drop"))
             t = t + stepping.astype(jnp.int32)
