@@ -20,8 +20,8 @@
 # waiting on an evaluation; in session 35 a DAgger step stopping on SIGTERM (finish the phase,
 # ~25 s, then write a checkpoint with its 2.5 GiB buffer) was killed at KILL_S = 20 before its
 # checkpoint landed, so KILL_S is 60 and the ablation checkpoints DAgger every 3 iterations.
-# The long-horizon training set generated in session 35 is committed as
-# data/repro/lh869/train_869.tgz and unpacked into WORK (its evaluation set is generated here).
+# The long-horizon sets are committed as data/repro/lh869/train_869.tgz (generated in session 35)
+# and eval_1000.tgz (session 36) and unpacked into WORK (their gen steps then find them complete).
 # The carry is capped at 64 MiB: with four rows in abl_rows, move .whl/mujoco_studio-*.whl and
 # .whl/pyopengl-*.whl aside for the call (nothing run here imports them; NOTES.md, session 33).
 set -u
