@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Issue 7's table on the GPU machine (after `source tools/gpu_env.sh`), R2R task, with the
-# committed r869 datasets as its train / eval sets and the teacher-forced rows trained elsewhere
-# (the CPU) taken through `--adopt` (NOTES.md, session 32):
+# committed r869 datasets (data/repro/r869/*.tgz) as its train / eval sets and the teacher-forced
+# rows trained elsewhere (the CPU) taken through `--adopt` (NOTES.md, session 32):
 #   bash tools/gpu_ablation.sh OUT ROWS [TIMEOUT_S]
 # e.g. ROWS=baseline,short_long,topological (evaluation only), then dagger / combined (DAgger +
 # evaluation) in later calls. env: ADOPT [abl_rows/adopt.json] (carry [".whl", "abl_rows"];
@@ -43,21 +43,22 @@ if [ -n "${RESUME:-}" ]; then
   for d in "$RESUME"/*.dagger; do [ -d "$d" ] && [ ! -e "$WORK/$(basename "$d")" ] && cp -r "$d" "$WORK/"; done
 fi
 TASKS=${TASKS:-r2r}
-case ",$TASKS," in *,r2r,*)
-  [ -d "$WORK/r2r_train" ] || cp -r data/repro/r869/train_869 "$WORK/r2r_train"
-  [ -d "$WORK/r2r_eval" ] || cp -r data/repro/r869/unseen_1000 "$WORK/r2r_eval" ;;
-esac
-# the long-horizon sets are committed as tarballs (data/repro/lh869/<set>.tgz holding <set>/;
-# compressed, as the carry's 64 MiB cap counts the tree's bytes): train_869 -> long_horizon_train,
-# eval_1000 -> long_horizon_eval (until it is committed, generated here)
-unpack_lh() {  # unpack_lh SET DEST
-  [ -d "$WORK/$2" ] || [ ! -f "data/repro/lh869/$1.tgz" ] && return 0
-  rm -rf "$WORK/.unpack" && mkdir -p "$WORK/.unpack" && tar xzf "data/repro/lh869/$1.tgz" -C "$WORK/.unpack" \
-    && mv "$WORK/.unpack/$1" "$WORK/$2" && rm -rf "$WORK/.unpack"
+# the committed sets are tarballs (data/repro/<r869|lh869>/<set>.tgz holding <set>/; compressed,
+# as the carry's 64 MiB cap counts the tree's bytes), unpacked into WORK under the ablation's
+# names: r869 train_869 -> r2r_train, unseen_1000 -> r2r_eval; lh869 train_869 ->
+# long_horizon_train, eval_1000 -> long_horizon_eval (a set not committed is generated here)
+unpack_set() {  # unpack_set DIR SET DEST
+  [ -d "$WORK/$3" ] || [ ! -f "$1/$2.tgz" ] && return 0
+  rm -rf "$WORK/.unpack" && mkdir -p "$WORK/.unpack" && tar xzf "$1/$2.tgz" -C "$WORK/.unpack" \
+    && mv "$WORK/.unpack/$2" "$WORK/$3" && rm -rf "$WORK/.unpack"
 }
+case ",$TASKS," in *,r2r,*)
+  unpack_set data/repro/r869 train_869 r2r_train
+  unpack_set data/repro/r869 unseen_1000 r2r_eval ;;
+esac
 case ",$TASKS," in *,long_horizon,*)
-  unpack_lh train_869 long_horizon_train
-  unpack_lh eval_1000 long_horizon_eval ;;
+  unpack_set data/repro/lh869 train_869 long_horizon_train
+  unpack_set data/repro/lh869 eval_1000 long_horizon_eval ;;
 esac
 timeout -k "${KILL_S:-60}" "$TIMEOUT_S" python -m experiments.ablation --out "$RUN" --work "$WORK" --tasks "$TASKS" \
   --rows "$ROWS" --preset small --world paper --train-episodes 869 \
