@@ -6,8 +6,9 @@
 # e.g. ROWS=baseline,short_long,topological (evaluation only), then dagger / combined (DAgger +
 # evaluation) in later calls. env: ADOPT [abl_rows/adopt.json] (carry [".whl", "abl_rows"];
 # "" trains every row here), WORK [/tmp/abl/work], RUN [/tmp/abl/out] (the ablation's --out),
-# EVAL_EPISODES [1000], EVAL_BATCH [1024], DRY [""; "1": print the steps only], RESUME [see below], EXTRA [more
-# ablation flags, word-split, e.g. "--dagger-rollout-batch 256 --dagger-train-steps 24"], TASKS [r2r;
+# EVAL_EPISODES [1000], EVAL_BATCH [1024], DRY [""; "1": print the steps only], RESUME [see
+# below], EXTRA [more ablation flags, word-split, e.g. "--dagger-rollout-batch 256
+# --dagger-train-steps 24"], TASKS [r2r;
 # "long_horizon" or "r2r,long_horizon": the long-horizon sets are generated here (seeds 0 / 1, as
 # the r2r ones were) and come back as OUT/lh_data.tgz, to commit as data/repro/lh869/<set>.tgz].
 # The table, eval reports, step markers and logs stay in RUN (a later call on the warm machine
@@ -22,8 +23,9 @@
 # checkpoint landed, so KILL_S is 60 and the ablation checkpoints DAgger every 3 iterations.
 # The long-horizon sets are committed as data/repro/lh869/train_869.tgz (generated in session 35)
 # and eval_1000.tgz (session 36) and unpacked into WORK (their gen steps then find them complete).
-# The carry is capped at 64 MiB: with four rows in abl_rows, move .whl/mujoco_studio-*.whl and
-# .whl/pyopengl-*.whl aside for the call (nothing run here imports them; NOTES.md, session 33).
+# The carry is capped at 64 MiB: move .whl/mujoco_studio-*.whl and .whl/pyopengl-*.whl aside for
+# the call (nothing run here imports them; NOTES.md, session 33) and carry at most two abl_rows
+# rows (4.3 MB each; tracked files 39.3 MB + wheels 18.9 MB in session 36).
 set -u
 OUT=${1:?usage: gpu_ablation.sh OUT ROWS [TIMEOUT_S]}
 ROWS=${2:?usage: gpu_ablation.sh OUT ROWS [TIMEOUT_S]}
