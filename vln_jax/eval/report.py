@@ -220,16 +220,22 @@ _RENDER: dict[Any, Any] = {}
 
 def render_poses(scene, pos: np.ndarray, quat: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
     """RGB [T, H, W, 3] uint8 and depth [T, H, W] metres re-rendered at the robot poses
-    pos [T, 3] / quat [T, 4] (``camera.camera_pose`` for ``cam.mount``), jitted per camera."""
+    pos [T, 3] / quat [T, 4] (``camera.camera_pose`` for ``cam.mount``), jitted per camera. The
+    mount's offset is an argument (as in the closed-loop rollout), so the mounts of one camera
+    share a program (``_RENDER`` is keyed by the camera with the default mount)."""
+    import dataclasses
+
+    from vln_jax.config import CameraConfig
     from vln_jax.world import camera, render
 
-    if cam not in _RENDER:
-        def one(sc, p, q):
-            cp, cq = camera.camera_pose(p, q, cam.mount)
-            fr = render.render(sc, cp, cq, cam)
+    key = dataclasses.replace(cam, mount=CameraConfig.mount)  # the renderer does not read the mount
+    if key not in _RENDER:
+        def one(sc, p, q, offset):
+            cp, cq = camera.camera_pose(p, q, offset)
+            fr = render.render(sc, cp, cq, key)
             return fr.rgb, fr.depth
 
-        _RENDER[cam] = sim_jit(jax.vmap(one, in_axes=(None, 0, 0)))
+        _RENDER[key] = sim_jit(jax.vmap(one, in_axes=(None, 0, 0, None)))
     # poses padded (last one repeated) to a power of two >= 8: one compile per length bucket,
     # not one per episode length
     pos, quat = np.asarray(pos, np.float32), np.asarray(quat, np.float32)  # [T, 3], [T, 4]
@@ -237,7 +243,7 @@ def render_poses(scene, pos: np.ndarray, quat: np.ndarray, cam) -> tuple[np.ndar
     pad = max(8, 1 << max(t - 1, 0).bit_length()) - t
     pos_p = np.concatenate([pos, np.repeat(pos[-1:], pad, 0)])  # [T + pad, 3]
     quat_p = np.concatenate([quat, np.repeat(quat[-1:], pad, 0)])  # [T + pad, 4]
-    rgb, depth = _RENDER[cam](scene, pos_p, quat_p)
+    rgb, depth = _RENDER[key](scene, pos_p, quat_p, camera.mount_offset(cam.mount))
     return np.asarray(rgb)[:t], np.asarray(depth)[:t]
 
 
