@@ -10,8 +10,9 @@ built per checkpoint, here) and the expert's action at each.
 data; only episodes in the checkpoint's training houses when those are known), preprocesses
 them with the checkpoint's vision config (its depth normalisation), runs
 :func:`navigator.episode_features` (visual tokens, one episode per jitted call, one compile)
-and keeps ``capacity`` evenly spaced valid steps (:func:`memory.build_bank`). Episodes are
-encoded ``chunk`` at a time, so host memory holds only that many episodes' preprocessed frames.
+and keeps ``capacity`` evenly spaced valid steps (:func:`memory.build_bank`). Frames are
+rendered ``chunk`` episodes at a time from one frame source over all the bank's houses (one
+render compile), so host memory holds only that many episodes' preprocessed frames.
 """
 
 from __future__ import annotations
@@ -84,18 +85,24 @@ def bank_from_dataset(params: Any, ncfg: NavigatorConfig, tok: Tokenizer, data_d
     feats, acts, valid = [], [], []
     features = precision.scoped(navigator.episode_features, matmul_precision)
     render_s = features_s = 0.0  # re-rendering + preprocessing, and the visual-token pass (incl. compiles)
+    # one frame source for all the bank's episodes (poses only; frames rendered per chunk): every
+    # house is generated once and stacked once, so one render program serves every chunk (a
+    # source per chunk regenerated its houses and compiled a render per distinct house count)
+    t0 = time.perf_counter()
+    arr = shard_data.encode_native(dataclasses.replace(ds, episodes=eps), tok, ncfg.vision,
+                                   ncfg.language.max_len, ncfg.num_actions, t_max,
+                                   render_batch=render_batch, frames="rerender")
+    render_s += time.perf_counter() - t0
     for i in range(0, len(eps), chunk):
-        sub = dataclasses.replace(ds, episodes=eps[i:i + chunk])
+        idx = np.arange(i, min(i + chunk, len(eps)))
         t0 = time.perf_counter()
-        arr = shard_data.encode_native(sub, tok, ncfg.vision, ncfg.language.max_len, ncfg.num_actions,
-                                       t_max, render_batch=render_batch)
-        b = arr.batch(np.arange(len(arr)))  # rgb [chunk, T, h, w, 3], depth [chunk, T, dh, dw, 1]
+        b = arr.batch(idx)  # rgb [chunk, T, h, w, 3], depth [chunk, T, dh, dw, 1]
         t1 = time.perf_counter()
         feats.append(features(params, b["rgb"], b["depth"], ncfg))  # [chunk, T, H]
         render_s += t1 - t0
         features_s += time.perf_counter() - t1
-        acts.append(arr.actions)
-        valid.append(arr.valid)
+        acts.append(arr.actions[idx])
+        valid.append(arr.valid[idx])
     f = np.concatenate(feats)  # [E, T, H]
     a, v = np.concatenate(acts), np.concatenate(valid)  # [E, T]
     bank = memory.build_bank(f, a, v, capacity, ncfg.num_actions)
