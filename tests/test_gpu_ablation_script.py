@@ -1,0 +1,64 @@
+"""``tools/gpu_ablation.sh`` (issue 7's table on the GPU machine) in its dry-run mode, on this
+CPU: the committed datasets (``data/repro/*/<set>.tgz``) unpack into WORK under the ablation's
+names and are complete, ``RESUME`` puts an earlier call's RUN folder and DAgger runs back, and
+the tarball comes out. A mistake here costs a GPU call, so it is checked before one."""
+
+import json
+import os
+import subprocess
+import sys
+import tarfile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(ROOT, "tools", "gpu_ablation.sh")
+
+
+def run_script(tmp_path, rows: str, **env: str) -> subprocess.CompletedProcess:
+    e = dict(os.environ, DRY="1", ADOPT="", WORK=str(tmp_path / "work"), RUN=str(tmp_path / "run"),
+             PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"], **env)
+    return subprocess.run(["bash", SCRIPT, str(tmp_path / "OUT"), rows, "120"], cwd=ROOT, env=e,
+                          capture_output=True, text=True, timeout=300)
+
+
+def manifest(path: str) -> dict:
+    with open(os.path.join(path, "manifest.json")) as f:
+        return json.load(f)
+
+
+def test_committed_sets_unpack_complete(tmp_path):
+    p = run_script(tmp_path, "baseline", TASKS="r2r,long_horizon")
+    assert p.returncode == 0, p.stderr
+    assert "ablation rc=0" in p.stdout, p.stdout
+    work = tmp_path / "work"
+    for name, episodes in [("r2r_train", 869), ("r2r_eval", 1000),
+                           ("long_horizon_train", 869), ("long_horizon_eval", 1000)]:
+        m = manifest(str(work / name))
+        assert m["complete"] and m["episodes"] == episodes, (name, m["episodes"])
+    assert not (work / ".unpack").exists()
+    # the dry run prints every step; the gen steps point at the unpacked sets (found complete there)
+    for step in ["r2r.gen_train", "r2r.baseline.eval", "long_horizon.gen_eval", "long_horizon.baseline.train"]:
+        assert step in p.stdout, step
+    assert f"--out {work / 'long_horizon_eval'}" in p.stdout
+    # both long-horizon sets are committed: no lh_data.tgz; the ablation folder comes back
+    assert not (tmp_path / "OUT" / "lh_data.tgz").exists()
+    with tarfile.open(tmp_path / "OUT" / "abl.tgz") as t:
+        assert "run/ablation.log" in t.getnames(), t.getnames()
+
+
+def test_resume_puts_back_markers_and_dagger_runs(tmp_path):
+    res = tmp_path / "resume"
+    (res / "out" / "steps").mkdir(parents=True)
+    (res / "out" / "steps" / "r2r.combined.dagger.json").write_text('{"name": "r2r.combined.dagger"}')
+    best = res / "r2r.combined.dagger" / "checkpoints" / "best"
+    best.mkdir(parents=True)
+    (best / "params.safetensors").write_bytes(b"x")
+    p = run_script(tmp_path, "combined", RESUME=str(res))
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "run" / "steps" / "r2r.combined.dagger.json").exists()
+    assert (tmp_path / "work" / "r2r.combined.dagger" / "checkpoints" / "best" / "params.safetensors").exists()
+    # the DAgger run travels back in the tarball's dagger_copy/ (logs only: no numbered checkpoint)
+    with tarfile.open(tmp_path / "OUT" / "abl.tgz") as t:
+        assert any(n.startswith("dagger_copy/r2r.combined.dagger") for n in t.getnames())
+    # a RESUME folder that is not an unpacked tarball is refused before anything runs
+    bad = run_script(tmp_path / "b", "combined", RESUME=str(tmp_path / "nothing"))
+    assert bad.returncode == 2 and "no " in bad.stdout and "out/steps" in bad.stdout, bad.stdout
