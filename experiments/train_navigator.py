@@ -2,7 +2,7 @@
 
     python -m experiments.train_navigator --data DIR --out runs/nav \
         [--preset small|paper] [--iterations 1000] [--batch-size 8] [--val-every 100] \
-        [--ckpt-every 100] [--seed 0] [--lr LR] [--split episode|house] \
+        [--ckpt-every 100] [--seed 0] [--lr LR] [--split episode|house] [--val-fraction 0.2] \
         [--precision float32|bfloat16] [--t-max N] [--num-actions 3|4] [--render-batch 256] \
         [--frames auto|memory|rerender] [--frame-memory-gib 32] [--t-buckets 1] \
         [--matmul-precision highest|tensorfloat32|default] [--memory none|short_long|topological|combined] \
@@ -68,6 +68,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="validation split: 20%% of episodes, or 20%% by unseen houses "
                          "(native data: by house_seed; folders: needs scene.txt / meta.json "
                          "in every episode folder)")
+    ap.add_argument("--val-fraction", type=float, default=0.2,
+                    help="share of the episodes (or, with --split house, of the houses' episodes) held "
+                         "out for validation, in (0, 1); each validation pass reads all of them, so at "
+                         "50k episodes 0.02 (1000) keeps it to seconds")
     ap.add_argument("--precision", default="float32", choices=("float32", "bfloat16"),
                     help="matmul dtype (bfloat16: mixed precision, float32 master weights)")
     ap.add_argument("--matmul-precision", default=None, choices=MATMUL_PRECISIONS,
@@ -95,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="pretrained language encoder to start from (see above)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
+    if not 0.0 < args.val_fraction < 1.0:
+        ap.error(f"--val-fraction {args.val_fraction}: must be in (0, 1)")
 
     from vln_jax.train.parallel import maybe_init_distributed
 
@@ -123,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         out = train(cfg, args.data, args.out, iterations=args.iterations,
                     batch_size=args.batch_size, val_every=args.val_every,
                     ckpt_every=args.ckpt_every, seed=args.seed, progress=not args.no_progress,
-                    optim_cfg=ocfg, t_max=args.t_max, split=args.split,
+                    optim_cfg=ocfg, t_max=args.t_max, split=args.split, val_fraction=args.val_fraction,
                     render_batch=args.render_batch, frames=args.frames,
                     frame_memory_gib=args.frame_memory_gib, t_buckets=args.t_buckets,
                     matmul_precision=args.matmul_precision, language_init=args.language_init)

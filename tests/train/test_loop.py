@@ -202,7 +202,7 @@ def test_house_split_action_plot_and_refused_checkpoints(dataset, tmp_path):
         load_navigator(ckpt, preset("paper"), good_vocab)
 
 
-def test_cli_and_make_target(dataset, tmp_path):
+def test_cli_and_make_target(dataset, tmp_path, capsys):
     import subprocess
 
     from experiments import train_navigator
@@ -210,9 +210,15 @@ def test_cli_and_make_target(dataset, tmp_path):
     run = str(tmp_path / "cli")
     assert train_navigator.main(["--data", dataset, "--out", run, "--iterations", "1",
                                  "--batch-size", "2", "--lr", "1e-3", "--no-progress",
-                                 "--ckpt-every", "2", "--val-every", "100"]) == 0
+                                 "--ckpt-every", "2", "--val-every", "100", "--val-fraction", "0.5"]) == 0
     cfg = json.load(open(os.path.join(run, "config.json")))
     assert cfg["train"]["split"] == "episode" and cfg["navigator"]["compute_dtype"] == "float32"
+    n = cfg["train"]["n_train"] + cfg["train"]["n_val"]
+    assert cfg["train"]["val_fraction"] == 0.5 and cfg["train"]["n_val"] == min(n - 1, max(1, round(0.5 * n)))
+    for bad in ("0", "1", "-0.1"):  # named, before any data loads
+        with pytest.raises(SystemExit) as e:
+            train_navigator.main(["--data", dataset, "--out", run, "--iterations", "1", "--val-fraction", bad])
+        assert e.value.code == 2 and f"--val-fraction {float(bad)}: must be in (0, 1)" in capsys.readouterr().err
     assert cfg["train"]["devices"] == jax.device_count()
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     dry = subprocess.run(["make", "-n", "navigator", f"DATA={dataset}", f"NAV_OUT={run}"],
