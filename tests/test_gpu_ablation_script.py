@@ -47,8 +47,8 @@ def test_committed_sets_unpack_complete(tmp_path):
 
 def test_resume_puts_back_markers_and_dagger_runs(tmp_path):
     res = tmp_path / "resume"
-    (res / "out" / "steps").mkdir(parents=True)
-    (res / "out" / "steps" / "r2r.combined.dagger.json").write_text('{"name": "r2r.combined.dagger"}')
+    (res / "run" / "steps").mkdir(parents=True)  # the tarball's RUN folder, under RUN's name
+    (res / "run" / "steps" / "r2r.combined.dagger.json").write_text('{"name": "r2r.combined.dagger"}')
     best = res / "r2r.combined.dagger" / "checkpoints" / "best"
     best.mkdir(parents=True)
     (best / "params.safetensors").write_bytes(b"x")
@@ -61,4 +61,4 @@ def test_resume_puts_back_markers_and_dagger_runs(tmp_path):
         assert any(n.startswith("dagger_copy/r2r.combined.dagger") for n in t.getnames())
     # a RESUME folder that is not an unpacked tarball is refused before anything runs
     bad = run_script(tmp_path / "b", "combined", RESUME=str(tmp_path / "nothing"))
-    assert bad.returncode == 2 and "no " in bad.stdout and "out/steps" in bad.stdout, bad.stdout
+    assert bad.returncode == 2 and f"no {tmp_path / 'nothing' / 'run' / 'steps'}" in bad.stdout, bad.stdout

@@ -35,13 +35,15 @@ WORK=${WORK:-/tmp/abl/work}
 RUN=${RUN:-/tmp/abl/out}
 mkdir -p "$WORK" "$OUT" "$RUN"
 # RESUME=DIR (carried, e.g. abl_rows/resume): an earlier call's tarball unpacked, whose machine was
-# lost: DIR/out (its RUN: step markers, logs) goes into RUN and DIR/<name>.dagger (its dagger_copy:
+# lost: DIR/<RUN's name> (its RUN, "out" for the default, "lh" for RUN=/tmp/abl/lh: step markers,
+# logs) goes into RUN and DIR/<name>.dagger (its dagger_copy:
 # params-only checkpoints/best, enough for the eval step, not to resume DAgger) into WORK, so a
 # finished DAgger step is not run again on a fresh machine (session 36: the machine was taken back
 # between the combined row's DAgger call and its evaluation call)
 if [ -n "${RESUME:-}" ]; then
-  [ -d "$RESUME/out/steps" ] || { echo "RESUME=$RESUME: no $RESUME/out/steps (an unpacked abl.tgz's out/)"; exit 2; }
-  cp -rn "$RESUME/out/." "$RUN/"
+  prev=$RESUME/$(basename "$RUN")  # the tarball holds RUN under its own name
+  [ -d "$prev/steps" ] || { echo "RESUME=$RESUME: no $prev/steps (an unpacked abl.tgz of a call with this RUN)"; exit 2; }
+  cp -rn "$prev/." "$RUN/"
   for d in "$RESUME"/*.dagger; do [ -d "$d" ] && [ ! -e "$WORK/$(basename "$d")" ] && cp -r "$d" "$WORK/"; done
 fi
 TASKS=${TASKS:-r2r}
