@@ -83,28 +83,34 @@ def test_batches_pad_the_last_batch():
 def test_render_poses_pads_to_a_length_bucket_and_equals_one_by_one():
     """Video frames: 3 and 5 poses both run the 8-pose program (one compile), padding is cut
     off, and each frame equals ``render.render`` at that pose's camera (to float32 rounding: a
-    separate program, fused differently; RGB within 1 of 255)."""
+    separate program, fused differently; RGB within 1 of 255). Generated house 2 at 16x16 (the
+    test datasets' camera): the 8-pose program is the one tests/eval/test_evaluate_lh.py's
+    videos compile and the reference tests/nav/test_env.py's mount render, so in the suite both
+    come from the persistent compilation cache."""
     import jax.numpy as jnp
 
-    from tests.world.test_render import make_house
+    from tests import helpers
     from vln_jax.config import CameraConfig
     from vln_jax.sim_jit import sim_jit
     from vln_jax.world import camera, render
 
-    cam = CameraConfig(width=16, height=12, fov_deg=90.0, max_depth=10.0, mount="head")
-    house = make_house()
+    cam = CameraConfig(width=16, height=16)
+    g = helpers.goal_house(2)
+    house = g.scene
     R._RENDER.pop(cam, None)
     # the reference: render.render at one camera pose, jitted on its own (one compile for the 8
     # frames; eager op-by-op rendering took ~40 s on CPU)
-    single = sim_jit(lambda sc, p, q: render.render(sc, *camera.camera_pose(p, q, cam.mount), cam))
-    pos = np.array([[1.0 + 0.4 * i, 1.5 + 0.2 * i, 0.3] for i in range(5)], np.float32)  # [5, 3]
+    single = sim_jit(render.render, static_argnums=3)
+    cells = np.argwhere(g.clear)  # open floor (tests/helpers.py)
+    xy = g.centers[tuple(cells[np.linspace(0, len(cells) - 1, 5).astype(int)].T)]  # [5, 2]
+    pos = np.concatenate([xy, np.full((5, 1), 0.3)], 1).astype(np.float32)  # [5, 3]
     yaw = np.linspace(0.0, 2.0, 5)
     quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], 1).astype(np.float32)  # [5, 4]
     for t in (3, 5):
         rgb, depth = R.render_poses(house, pos[:t], quat[:t], cam)
-        assert rgb.shape == (t, 12, 16, 3) and rgb.dtype == np.uint8 and depth.shape == (t, 12, 16)
+        assert rgb.shape == (t, 16, 16, 3) and rgb.dtype == np.uint8 and depth.shape == (t, 16, 16)
         for i in range(t):
-            fr = single(house, jnp.asarray(pos[i]), jnp.asarray(quat[i]))
+            fr = single(house, *camera.camera_pose(jnp.asarray(pos[i]), jnp.asarray(quat[i]), cam.mount), cam)
             np.testing.assert_allclose(rgb[i].astype(np.int16), np.asarray(fr.rgb).astype(np.int16), atol=1)
             np.testing.assert_allclose(depth[i], np.asarray(fr.depth), rtol=1e-5, atol=1e-6)
     assert R._RENDER[cam]._cache_size() == 1  # 3 and 5 poses: one program

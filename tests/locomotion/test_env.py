@@ -82,7 +82,7 @@ def test_fall_terminates(setup):
 def test_command_sampling_covers_navigation_and_standing():
     cfg = LocomotionConfig(command=CommandConfig())
     keys = jax.random.split(jax.random.PRNGKey(0), 4000)
-    cmds = np.asarray(jax.vmap(lambda k: E.sample_command(k, cfg, jnp.bool_(False)))(keys))
+    cmds = np.asarray(jax.jit(jax.vmap(lambda k: E.sample_command(k, cfg, jnp.bool_(False))))(keys))
     nav = E.nav_commands(cfg)
     np.testing.assert_allclose(nav, [[0.6, 0, 0], [0, 0, 0.5], [0, 0, -0.5]])
     frac = lambda c: np.mean(np.all(np.isclose(cmds, c, atol=1e-6), axis=1))
@@ -92,7 +92,7 @@ def test_command_sampling_covers_navigation_and_standing():
         assert frac(c) > 0.10, (c, frac(c))  # nav_prob 0.4 over 3 commands ~ 0.133 each
     assert cmds[:, 0].max() >= 0.8 and np.abs(cmds[:, 2]).max() >= 0.8  # margin over nav
     # switching mode: only navigation commands or standing
-    sw = np.asarray(jax.vmap(lambda k: E.sample_command(k, cfg, jnp.bool_(True)))(keys[:500]))
+    sw = np.asarray(jax.jit(jax.vmap(lambda k: E.sample_command(k, cfg, jnp.bool_(True))))(keys[:500]))
     allowed = np.concatenate([nav, np.zeros((1, 3))])
     assert np.all(np.any(np.all(np.isclose(sw[:, None], allowed[None], atol=1e-6), -1), -1))
 
@@ -100,7 +100,7 @@ def test_command_sampling_covers_navigation_and_standing():
 def test_nav_weights_set_the_odds_of_each_navigation_command():
     cfg = LocomotionConfig(command=CommandConfig(stand_prob=0.0, nav_prob=1.0, nav_weights=(1.0, 0.0, 3.0)))
     keys = jax.random.split(jax.random.PRNGKey(1), 4000)
-    cmds = np.asarray(jax.vmap(lambda k: E.sample_command(k, cfg, jnp.bool_(False)))(keys))
+    cmds = np.asarray(jax.jit(jax.vmap(lambda k: E.sample_command(k, cfg, jnp.bool_(False))))(keys))
     frac = [np.mean(np.all(np.isclose(cmds, c, atol=1e-6), axis=1)) for c in E.nav_commands(cfg)]
     assert frac[1] == 0.0  # weight 0: never turn left
     assert abs(frac[0] - 0.25) < 0.03 and abs(frac[2] - 0.75) < 0.03, frac
@@ -151,7 +151,7 @@ def test_batched_step_equals_single_env_steps(setup):
     env, s0, s1, act = setup["env"], setup["s0"], setup["s1"], setup["act"]
     one = sim_jit(env.step)
     for i in (0, N - 1):
-        si = jax.tree.map(lambda x, i=i: x[i], s0)
+        si = jax.tree.map(lambda x, i=i: np.asarray(x)[i], s0)  # on the host (eager slices: ~2 s of compiles)
         out = one(si, act[i])
         np.testing.assert_allclose(
             out.pipeline_state.qpos,

@@ -321,10 +321,11 @@ def test_combined_variant_is_differentiable(params, tokens):
         return -jax.nn.log_softmax(logits)[:, 1].mean()
 
     value, grads = jax.jit(jax.value_and_grad(loss))(params)
+    grads = jax.device_get(grads)  # checked on the host (eager ops per leaf shape: ~4 s of compiles)
     assert np.isfinite(float(value))
-    assert all(bool(jnp.isfinite(g).all()) for g in jax.tree.leaves(grads))
-    assert float(jnp.abs(grads["topo"]["attn"]["value"]["kernel"]).max()) > 0
-    assert float(jnp.abs(grads["lxrt"]["self"]["key"]["kernel"]).max()) > 0
+    assert all(bool(np.isfinite(g).all()) for g in jax.tree.leaves(grads))
+    assert float(np.abs(grads["topo"]["attn"]["value"]["kernel"]).max()) > 0
+    assert float(np.abs(grads["lxrt"]["self"]["key"]["kernel"]).max()) > 0
 
 
 def test_bank_blend_and_bad_bank(params, bank, tokens):

@@ -51,12 +51,18 @@ def test_shapes_and_attention(model):
     assert float(jnp.abs(out.lang_attention[..., ~np.asarray(mask)]).max()) < 1e-6, "padding got attention"
 
 
+@jax.jit
+def tokens(params, ids, mask, rgb, depth):  # noqa: ANN001, ANN201
+    """The language and visual tokens, jitted (eager, op by op, they compiled ~6 s of small
+    programs on CPU)."""
+    return nav.encode_language(params, ids, mask, CFG), nav.visual_tokens(params, rgb, depth, CFG)
+
+
 def test_scan_equals_manual_recurrence(model):
     params, apply = model
     ids, mask, rgb, depth = episode(1)
     out = apply(params, ids, mask, rgb, depth)
-    lang = nav.encode_language(params, ids, mask, CFG)
-    vis = nav.visual_tokens(params, rgb, depth, CFG)
+    lang, vis = tokens(params, ids, mask, rgb, depth)
     lang_kv = lxrt.language_kv(params["lxrt"], lang)  # apply projects the language K/V once
     state = lang[0]
     for t in range(T):
@@ -72,8 +78,7 @@ def test_scan_unroll_is_the_same_function(model):
     T = 4: the remainder step too)."""
     params, _ = model
     ids, mask, rgb, depth = episode(4)
-    lang = nav.encode_language(params, ids, mask, CFG)
-    vis = nav.visual_tokens(params, rgb, depth, CFG)
+    lang, vis = tokens(params, ids, mask, rgb, depth)
     ref = jax.jit(nav.scan_steps)(params, lang, mask, vis)
     got = jax.jit(functools.partial(nav.scan_steps, unroll=3))(params, lang, mask, vis)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref), strict=True):

@@ -396,7 +396,7 @@ def test_max_pool_gradient_matches_torch_with_ties() -> None:
         def loss(v, w=window, s=stride, p=padding, gw=ggj):  # noqa: ANN001, ANN202
             return jnp.sum(jax.vmap(lambda im: conv.max_pool(im, window=w, stride=s, padding=p))(v) * gw)
 
-        dx = np.asarray(jax.grad(loss)(jnp.asarray(x.transpose(0, 2, 3, 1))))
+        dx = np.asarray(jax.jit(jax.grad(loss))(jnp.asarray(x.transpose(0, 2, 3, 1))))  # eager: ~4 s of op compiles
         np.testing.assert_allclose(dx, xt.grad.numpy().transpose(0, 2, 3, 1), rtol=1e-6, atol=1e-6,
                                    err_msg=f"window {window} stride {stride} padding {padding}")
 

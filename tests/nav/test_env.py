@@ -107,7 +107,7 @@ def test_batched_step_equals_single(setup):
     # the batch of states is stacked from single resets (the batched reset runs inside every
     # closed-loop rollout, tests/eval/test_closed_loop.py; compiling it here costs ~18 s)
     singles = [reset(scene, fields, 1, st) for st in starts]
-    sb = jax.tree.map(lambda *x: jnp.stack(x), *singles)
+    sb = jax.tree.map(lambda *x: np.stack(x), *singles)  # on the host (eager jnp.stack: ~3 s of compiles)
     # sim_jit around the vmap: the batched step is compiled with the simulation programs' options
     # (an eager vmap of the jitted step would compile it as a plain nested jax.jit)
     sb = sim_jit(jax.vmap(lambda s: step(s, jnp.int32(FORWARD))))(sb)
