@@ -572,6 +572,14 @@ def test_tiled_overflow_fallback_is_exact(generated):
         ref = render.render_bruteforce_batch_jit(sc, p, q, cfg=CFG_T)
         got = render.render_batch_jit(sc, p, q, cfg=CFG_T, tiling=tiny)
         _assert_frames_equal(got, ref, f"tiny slots, {n_in} overflowing of {len(p)}")
+    # one camera (K = B = 1: its program has no fix-all branch): an overflowing camera is redone
+    i = int(np.flatnonzero(over)[0])
+    one = jax.tree.map(lambda x: np.asarray(x)[i], scenes)
+    _assert_frames_equal(
+        render.render_jit(one, pos[i], quat[i], cfg=CFG_T, tiling=tiny),
+        render.render_bruteforce_jit(one, pos[i], quat[i], cfg=CFG_T),
+        "tiny slots, one overflowing camera alone",
+    )
 
 
 def test_vmap_of_render_uses_batch_rule(generated):

@@ -789,6 +789,8 @@ def _render_many(
     def fix_all(fr):
         return brute(scenes, cam_pos, cam_quat)
 
+    if k == b:  # one camera (K = B): more than K can never overflow, so fix_all is not compiled
+        return lax.switch(jnp.where(n_over == 0, 0, 1), (keep, fix_some), frames)
     branch = jnp.where(n_over == 0, 0, jnp.where(n_over <= k, 1, 2))
     return lax.switch(branch, (keep, fix_some, fix_all), frames)
 
