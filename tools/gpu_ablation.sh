@@ -4,7 +4,7 @@
 # rows trained elsewhere (the CPU) taken through `--adopt` (NOTES.md, session 32):
 #   bash tools/gpu_ablation.sh OUT ROWS [TIMEOUT_S]
 # e.g. ROWS=baseline,short_long,topological (evaluation only), then dagger / combined (DAgger +
-# evaluation) in later calls. env: ADOPT [abl_rows/adopt.json] (carry [".whl", "abl_rows"];
+# evaluation) in later calls. env: ADOPT [abl_rows/adopt.json if it exists] (carry [".whl", "abl_rows"];
 # "" trains every row here), WORK [/tmp/abl/work], RUN [/tmp/abl/out] (the ablation's --out),
 # EVAL_EPISODES [1000], EVAL_BATCH [1024], DRY [""; "1": print the steps only], RESUME [see
 # below], EXTRA [more ablation flags, word-split, e.g. "--dagger-rollout-batch 256
@@ -30,7 +30,12 @@ set -u
 OUT=${1:?usage: gpu_ablation.sh OUT ROWS [TIMEOUT_S]}
 ROWS=${2:?usage: gpu_ablation.sh OUT ROWS [TIMEOUT_S]}
 TIMEOUT_S=${3:-540}
-ADOPT=${ADOPT-abl_rows/adopt.json}
+# ADOPT unset: abl_rows/adopt.json when it is here; a fresh checkout has no abl_rows (ignored by
+# git; session 38's checkout lost it), and then every row trains on this machine
+if [ -z "${ADOPT+x}" ]; then
+  ADOPT=abl_rows/adopt.json
+  [ -f "$ADOPT" ] || { echo "no $ADOPT here: nothing adopted, every teacher-forced row trains here"; ADOPT=; }
+fi
 WORK=${WORK:-/tmp/abl/work}
 RUN=${RUN:-/tmp/abl/out}
 mkdir -p "$WORK" "$OUT" "$RUN"
