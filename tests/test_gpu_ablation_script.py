@@ -62,3 +62,24 @@ def test_resume_puts_back_markers_and_dagger_runs(tmp_path):
     # a RESUME folder that is not an unpacked tarball is refused before anything runs
     bad = run_script(tmp_path / "b", "combined", RESUME=str(tmp_path / "nothing"))
     assert bad.returncode == 2 and f"no {tmp_path / 'nothing' / 'run' / 'steps'}" in bad.stdout, bad.stdout
+
+
+def test_unset_adopt_without_abl_rows_trains_here(tmp_path):
+    """A fresh checkout has no abl_rows/ (ignored by git): ADOPT unset then adopts nothing, says
+    so, and the LH DAgger row trains its teacher-forced start first (its baseline is not evaluated
+    again). Run from a folder of links to the repo's entries other than abl_rows."""
+    tree = tmp_path / "tree"
+    tree.mkdir()
+    for name in os.listdir(ROOT):
+        if name != "abl_rows":
+            os.symlink(os.path.join(ROOT, name), tree / name)
+    e = dict(os.environ, DRY="1", TASKS="long_horizon", WORK=str(tmp_path / "work"), RUN=str(tmp_path / "lh"),
+             PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
+    e.pop("ADOPT", None)
+    p = subprocess.run(["bash", os.path.join(tree, "tools", "gpu_ablation.sh"), str(tmp_path / "OUT"), "dagger",
+                        "120"], cwd=tree, env=e, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0 and "ablation rc=0" in p.stdout, p.stdout + p.stderr
+    assert "no abl_rows/adopt.json here: nothing adopted" in p.stdout, p.stdout
+    steps = [line.split()[0] for line in p.stdout.splitlines() if line.startswith("long_horizon.")]
+    assert steps[-3:] == ["long_horizon.baseline.train", "long_horizon.dagger.dagger", "long_horizon.dagger.eval"], steps
+    assert "long_horizon.baseline.eval" not in steps
