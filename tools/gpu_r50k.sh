@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Issue 6's ">= 50,000 episodes" row of the reproduction table, on one GPU machine kept warm for
 # a whole session. Each call, on the same machine (NOTES.md, sessions 36-39):
-#   source tools/gpu_env.sh <commit> || exit 1; bash tools/gpu_r50k.sh "$OUT" [WAIT_S=570]
+#   source tools/gpu_env.sh <commit> || exit 1; bash tools/gpu_r50k.sh "$OUT" [WAIT_S=540]
 # The first call starts the whole chain (tools/gpu_reproduce.sh: generate N episodes, train,
 # validate, evaluate closed loop) as ONE pipeline in its own process session (setsid), which the
 # device machine lets run on between calls until the machine goes back. Every call, the first
@@ -9,7 +9,10 @@
 # exists so far into OUT: r50k.tgz (the run folder without the shards, the pipeline's log) and
 # autotune_<gpu>.tgz (XLA's per-fusion autotune results, to commit as data/xla_autotune/<gpu>.tgz
 # so a later machine skips re-autotuning the same convs / GEMMs). Call again at once (within the
-# machine's 30-s idle release) while it says "still running". Session 39 ran the chain one step
+# machine's 30-s idle release) while it says "still running". WAIT_S 540 leaves a 600-s call
+# room for gpu_env.sh's install (~20 s; the pipeline runs on meanwhile) and the pack; in the last
+# call of a session, give WAIT_S = the budget left less ~40 s, so the pack lands before the
+# machine goes back. Session 39 ran the chain one step
 # per call instead and lost ~300 s to restarts at call boundaries (imports, house pools, data
 # loads, compiles, a stopped evaluation): bench/results/raw/session39/README.md.
 # The pipeline runs from a snapshot of this tree, of the installed wheels (/tmp/site) and of the
@@ -33,7 +36,7 @@
 # through to gpu_reproduce.sh (a small CPU check of the chain); R50K_PIPELINE replaces the chain
 # by another command (tests/test_gpu_r50k_script.py).
 out=${1:?usage: gpu_r50k.sh OUT [WAIT_S]}
-WAIT_S=${2:-570}
+WAIT_S=${2:-540}
 N=${N:-50000} ITERS=${ITERS:-300} E=${E:-1000} GEN_B=${GEN_B:-4096}
 W=${WORK:-/tmp/r50k_work} R=${RUN:-/tmp/r50k}
 SITE=${SITE:-/tmp/site} CACHE=${CACHE:-/tmp/jaxcache} POLL_S=${POLL_S:-10}
@@ -77,6 +80,9 @@ start() {  # snapshot the tree, the wheels and the cache; start the chain in its
 }
 
 echo "gpu_r50k: N=$N ITERS=$ITERS GEN_B=$GEN_B (card ${VLN_GPU:-unknown}) WAIT_S=$WAIT_S WORK=$W RUN=$R"
+# the device machine ends a call's leftover processes unless they started a new session, and
+# ends every process of the user when that user is not root (its README, "A fresh machine")
+[ "$(id -u)" = 0 ] || echo "gpu_r50k: warning: running as $(id -un), not root: the pipeline may not outlive this call"
 if [ -f "$P/rc" ]; then
   echo "gpu_r50k: the pipeline finished in an earlier call (rc=$(cat "$P/rc"))"
 elif alive; then
