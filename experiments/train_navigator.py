@@ -6,7 +6,7 @@
         [--precision float32|bfloat16] [--t-max N] [--num-actions 3|4] [--render-batch 256] \
         [--frames auto|memory|rerender] [--frame-memory-gib 32] [--t-buckets 1] \
         [--matmul-precision highest|tensorfloat32|default] [--memory none|short_long|topological|combined] \
-        [--language-init minilm]
+        [--language-init minilm] [--t-bucket-edges 40,72,160] [--compile-only]
 
 --data DIR: a native dataset (DIR/manifest.json, written by experiments.generate_dataset:
 frames re-rendered from the stored camera poses, tokens and vocab.txt from the dataset, depth
@@ -82,6 +82,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--t-buckets", type=int, default=1,
                     help="length buckets: each batch is drawn within one and padded to its edge, "
                          "not to the longest episode (1: off; each bucket compiles the step once)")
+    ap.add_argument("--t-bucket-edges", default=None,
+                    help="comma-separated bucket edges (padded lengths) instead of the computed "
+                         "ones, e.g. 40,72,160: ascending, the last >= the longest training episode "
+                         "and <= --t-max; with --t-max they fix every program's shapes across datasets")
+    ap.add_argument("--compile-only", action="store_true",
+                    help="set up as for training, compile each bucket's train step and the validation "
+                         "step (into JAX's persistent cache when JAX_COMPILATION_CACHE_DIR is set), "
+                         "train nothing; a later run with the same flags on data of the same shapes "
+                         "loads them from the cache (tools/gpu_r50k.sh does this while it generates)")
     ap.add_argument("--num-actions", type=int, default=None, choices=(3, 4),
                     help="navigator actions (default: native data: 3 for R2R, 4 for "
                          "long-horizon; folders: 3)")
@@ -101,6 +110,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not 0.0 < args.val_fraction < 1.0:
         ap.error(f"--val-fraction {args.val_fraction}: must be in (0, 1)")
+    edges = None
+    if args.t_bucket_edges is not None:
+        try:
+            edges = [int(e) for e in args.t_bucket_edges.split(",")]
+        except ValueError:
+            ap.error(f"--t-bucket-edges {args.t_bucket_edges!r}: must be comma-separated integers, e.g. 40,72,160")
 
     from vln_jax.train.parallel import maybe_init_distributed
 
@@ -132,10 +147,13 @@ def main(argv: list[str] | None = None) -> int:
                     optim_cfg=ocfg, t_max=args.t_max, split=args.split, val_fraction=args.val_fraction,
                     render_batch=args.render_batch, frames=args.frames,
                     frame_memory_gib=args.frame_memory_gib, t_buckets=args.t_buckets,
-                    matmul_precision=args.matmul_precision, language_init=args.language_init)
+                    matmul_precision=args.matmul_precision, language_init=args.language_init,
+                    t_bucket_edges=edges, compile_only=args.compile_only)
     except TrainingStopped as e:
         print(e)
         return e.exit_code
+    if args.compile_only:
+        return 0
     v = out["val"]
     s = v["summary"]
     flag = f"; COLLAPSED onto {s['dominant_prediction']}" if s["collapsed"] else ""

@@ -42,7 +42,8 @@ def test_chain_runs_on_between_calls_and_its_status_comes_back(tmp_path):
     assert where[0] == str(work / "pipeline" / "src")  # a snapshot, not the tree a later call replaces
     assert (work / "pipeline" / "src" / "tools" / "gpu_reproduce.sh").exists()
     assert not (work / "pipeline" / "src" / ".git").exists()
-    assert where[1] == "--val-fraction 0.02 --val-every 300 |--chunk 8192 |3|.", where[1]
+    assert where[1] == ("--val-fraction 0.02 --val-every 300 --t-bucket-edges 40,72,160 --t-max 160 "
+                        "--frames rerender |--chunk 8192 |3|."), where[1]
     assert "run/where.log" in names(tmp_path / "out1" / "r50k.tgz")
 
     (work / "go").touch()
@@ -64,12 +65,13 @@ def test_chain_dead_without_status_is_started_again(tmp_path):
     (work / "pipeline" / "pid").write_text(str(dead.pid))
     (work / "pipeline" / "log").write_text("the killed chain's log\n")
     (work / "go").touch()
-    p = call(tmp_path, "30", "out", N="20", ITERS="7", GEN_B="3")
+    p = call(tmp_path, "30", "out", N="20", ITERS="7", GEN_B="3", EDGES="16,24", TMAX="30")
     assert "stopped without an exit status: starting it again" in p.stdout, p.stdout
     assert p.returncode == 3 and "finished rc=3" in p.stdout, p.stdout
     assert (work / "pipeline.prev.log").read_text() == "the killed chain's log\n"
     where = (tmp_path / "run" / "where.log").read_text().splitlines()
-    assert where[1] == "--val-fraction 0.02 --val-every 7 |--chunk 6 |3|.", where[1]
+    assert where[1] == ("--val-fraction 0.02 --val-every 7 --t-bucket-edges 16,24 --t-max 30 "
+                        "--frames rerender |--chunk 6 |2|."), where[1]
 
 
 def test_bad_numbers_are_refused_by_name(tmp_path):
@@ -77,6 +79,8 @@ def test_bad_numbers_are_refused_by_name(tmp_path):
     assert p.returncode == 2 and "WAIT_S=ten: must be a whole number" in p.stdout, p.stdout
     p = call(tmp_path, "5", "out", GEN_B="4k")
     assert p.returncode == 2 and "GEN_B=4k: must be a whole number" in p.stdout, p.stdout
+    p = call(tmp_path, "5", "out", EDGES="40;72")
+    assert p.returncode == 2 and "EDGES=40;72: must be comma-separated whole numbers" in p.stdout, p.stdout
     assert not (tmp_path / "work" / "pipeline").exists()
 
 

@@ -21,17 +21,22 @@
 # an exit status (killed) is started again; gpu_reproduce.sh's .done markers and resumable steps
 # (generation by shard, training by checkpoint) go on where it stopped. A fresh machine starts
 # over: the 50k shards (~240 MB) cannot travel.
+# The chain is tools/gpu_r50k_chain.sh: while generating it compiles the training programs ahead
+# on the committed 869 set (--compile-only), so the run loads them from the compile cache; the
+# fixed length-bucket edges EDGES and TMAX make the programs' shapes independent of the data.
 # Same 64 training houses (seed 0) as the 869 row and the committed 1000-episode unseen set
 # (data/repro/r869/unseen_1000.tgz), and 300 iterations at batch 16 as the 869 row trained
 # (session 26), so the episode count is the only change. Training holds out 2% (1000 episodes),
-# validates once at the end (--val-every ITERS) and uses 3 length buckets. The navigator alone is
+# validates once at the end (--val-every ITERS) and uses the 3 length buckets session 39's 50k
+# set got ([40, 72, 160], fixed so the compile-ahead knows them). The navigator alone is
 # evaluated (AGENTS=): the baselines on this unseen set are in the 869 row's table.
 # Device-time estimate on an H100 (session 39's measurements): start ~30 s; generation at B = 4096
 # 600-760 s plus ~90 s of import / house pool / compile (B = 4096 is measured on an H200 only:
 # 297k episodes/hour; B = 2048 on an H100: 237k); training ~40 s data + ~360 s compile of the
-# three buckets + 300 x ~0.93 s; validation ~70 s; evaluation ~133 s: ~1500-1700 s of 1800.
+# three buckets (~0 if the compile-ahead's programs load) + 300 x ~0.93 s; validation ~70 s;
+# evaluation ~133 s: ~1500-1700 s of 1800 without the compile-ahead, ~1150-1350 s with it.
 # env (defaults in brackets): N [50000], ITERS [300], GEN_B [4096], WORK [/tmp/r50k_work],
-# RUN [/tmp/r50k], E [1000] (the committed set is unpacked only for 1000), SITE [/tmp/site],
+# RUN [/tmp/r50k], EDGES [40,72,160], TMAX [160] (3200 control steps / 20), E [1000] (the committed set is unpacked only for 1000), SITE [/tmp/site],
 # CACHE [/tmp/jaxcache], POLL_S [10]; NAV / WORLD / BS / EVAL_HOUSES / GEN_ARGS / TRAIN_ARGS pass
 # through to gpu_reproduce.sh (a small CPU check of the chain); R50K_PIPELINE replaces the chain
 # by another command (tests/test_gpu_r50k_script.py).
@@ -39,13 +44,16 @@ out=${1:?usage: gpu_r50k.sh OUT [WAIT_S]}
 WAIT_S=${2:-540}
 N=${N:-50000} ITERS=${ITERS:-300} E=${E:-1000} GEN_B=${GEN_B:-4096}
 W=${WORK:-/tmp/r50k_work} R=${RUN:-/tmp/r50k}
+EDGES=${EDGES:-40,72,160} TMAX=${TMAX:-160}
 SITE=${SITE:-/tmp/site} CACHE=${CACHE:-/tmp/jaxcache} POLL_S=${POLL_S:-10}
 P=$W/pipeline
 root=$(cd "$(dirname "$0")/.." && pwd)
 t0=$(date +%s)
-for v in WAIT_S N ITERS E GEN_B POLL_S; do
+for v in WAIT_S N ITERS E GEN_B POLL_S TMAX; do
   [[ ${!v} =~ ^[0-9]+$ ]] || { echo "gpu_r50k: $v=${!v}: must be a whole number"; exit 2; }
 done
+[[ $EDGES =~ ^[0-9]+(,[0-9]+)*$ ]] || { echo "gpu_r50k: EDGES=$EDGES: must be comma-separated whole numbers"; exit 2; }
+TBUCKETS=$(( $(tr -cd , <<< "$EDGES" | wc -c) + 1 ))
 mkdir -p "$W" "$out" "$R"
 
 alive() { [ -f "$P/pid" ] && kill -0 "$(cat "$P/pid")" 2>/dev/null; }
@@ -68,11 +76,12 @@ start() {  # snapshot the tree, the wheels and the cache; start the chain in its
   if [ "$E" = 1000 ] && [ ! -e "$W/.done_gen_unseen" ]; then
     tar xzf "$root/data/repro/r869/unseen_1000.tgz" -C "$W" && touch "$W/.done_gen_unseen" || return 1
   fi
-  local chain="bash tools/gpu_reproduce.sh '$R' '$N' '$ITERS'"
+  local chain="bash tools/gpu_r50k_chain.sh '$R' '$N' '$ITERS'"
   [ -n "${R50K_PIPELINE:-}" ] && chain=$R50K_PIPELINE
   PYTHONPATH=$pypath JAX_COMPILATION_CACHE_DIR=$P/jaxcache E=$E GEN_B=$GEN_B \
-    GEN_ARGS="--chunk $((2 * GEN_B)) ${GEN_ARGS:-}" TBUCKETS=3 AGENTS= WORK=$W RUN=$R \
-    TRAIN_ARGS="--val-fraction 0.02 --val-every $ITERS ${TRAIN_ARGS:-}" P=$P CHAIN=$chain \
+    GEN_ARGS="--chunk $((2 * GEN_B)) ${GEN_ARGS:-}" TBUCKETS=$TBUCKETS AGENTS= WORK=$W RUN=$R \
+    TRAIN_ARGS="--val-fraction 0.02 --val-every $ITERS --t-bucket-edges $EDGES --t-max $TMAX --frames rerender ${TRAIN_ARGS:-}" \
+    P=$P CHAIN=$chain \
     setsid bash -c 'echo $$ > "$P/pid"; cd "$P/src" && (eval "$CHAIN"); echo $? > "$P/rc.tmp"; mv "$P/rc.tmp" "$P/rc"' \
     > "$P/log" 2>&1 < /dev/null &
   for _ in $(seq 50); do [ -s "$P/pid" ] && return 0; sleep 0.1; done

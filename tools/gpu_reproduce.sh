@@ -21,6 +21,8 @@
 # run folder and the .done markers live there), WORK [/tmp/repro] where the shards go (not sent back: frames
 # are re-rendered from them). Logs, stats, the training run's plots / config and every
 # evaluation report go under OUT; a summary of the headline numbers is printed at the end.
+# GEN_MEM_FRACTION [XLA_PYTHON_CLIENT_MEM_FRACTION] the generation's share of the card (lower
+# it when another process shares the card, as gpu_r50k.sh's compile-ahead does).
 # DEADLINE_S []: seconds this script may run (e.g. 540 in a 600 s call). Each part then runs
 # under `timeout --preserve-status`: SIGTERM a grace before the part's share ends, SIGKILL at
 # its end (137), 20 s kept for packing. Training's grace is GRACE_S [120] (it checkpoints the
@@ -82,7 +84,8 @@ step() {  # step NAME CMD...: run CMD with its log in OUT/NAME.log; print rc, se
 }
 
 gen() {  # gen NAME EPISODES DIR SEED HOUSES
-  step "$1" python -m experiments.generate_dataset --episodes "$2" --out "$3" --seed "$4" \
+  step "$1" env XLA_PYTHON_CLIENT_MEM_FRACTION="${GEN_MEM_FRACTION:-$XLA_PYTHON_CLIENT_MEM_FRACTION}" \
+    python -m experiments.generate_dataset --episodes "$2" --out "$3" --seed "$4" \
     --houses "$5" --batch "$GEN_B" --preset "$WORLD" --no-progress $GEN_ARGS || return 1
   mkdir -p "$out/$1" "$out/datasets"
   cp "$3"/stats.json "$3"/config.json "$3"/manifest.json "$out/$1/" 2>/dev/null

@@ -389,6 +389,24 @@ def bucket_edges(lengths: Sequence[int] | np.ndarray, n_buckets: int, t_max: int
     return edges[::-1]
 
 
+def check_bucket_edges(edges: Any, longest: int, t_max: int) -> list[int]:
+    """Explicit bucket edges (``t_bucket_edges``) as a list, or ``ValueError`` naming the field:
+    1-64 strictly ascending integers >= 1, the last covering the longest training episode
+    (``longest`` steps) and none above ``t_max`` (the padded length of the arrays)."""
+    try:
+        out = [int(e) for e in edges]
+    except (TypeError, ValueError):
+        raise ValueError(f"t_bucket_edges={edges!r}: must be a list of integers") from None
+    if any(isinstance(e, bool) or int(e) != e for e in edges):
+        raise ValueError(f"t_bucket_edges={list(edges)!r}: must be a list of integers")
+    if not 1 <= len(out) <= 64 or out[0] < 1 or any(b <= a for a, b in zip(out, out[1:])):
+        raise ValueError(f"t_bucket_edges={out}: must be 1-64 strictly ascending integers >= 1")
+    if out[-1] < longest or out[-1] > t_max:
+        raise ValueError(f"t_bucket_edges={out}: the last edge must be in [{longest} (the longest "
+                         f"training episode), {t_max} (t_max)]")
+    return out
+
+
 def bucket_groups(lengths: Sequence[int] | np.ndarray, edges: Sequence[int]) -> np.ndarray:
     """[N] int64: the bucket of each episode, the first edge >= its length."""
     g = np.searchsorted(np.asarray(edges), np.asarray(lengths, np.int64), side="left")

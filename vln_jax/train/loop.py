@@ -66,6 +66,7 @@ import json
 import os
 import signal
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -118,6 +119,40 @@ def eval_step(params, b, cfg: NavigatorConfig):
     logits = _batch_logits(params, b, cfg, jax.random.key(0), deterministic=True)
     out = masked_cross_entropy(logits, b["actions"], b["valid"])
     return {k: out[k] for k in ("ce_sum", "n_valid", "n_correct", "confusion")}
+
+
+def _compile_programs(params, opt_state, tr_arr: data_mod.EpisodeArrays, va_arr: data_mod.EpisodeArrays,
+                      edges: list[int], groups: np.ndarray | None, batch_size: int, rows: slice,
+                      mesh, cfg: NavigatorConfig, ocfg: OptimConfig, rng: jax.Array,
+                      steps_precision) -> dict[str, float]:
+    """``train(compile_only=True)``: build one batch per bucket edge the way the loop does (the
+    frames re-rendered or gathered, ``prepare_batch``) and compile :func:`train_step` for it,
+    then :func:`eval_step` for the first validation batch (:func:`evaluate`'s layout); seconds
+    per program (frames and preparation included). A bucket with no training episode is
+    skipped (no batch of it is ever drawn)."""
+    secs: dict[str, float] = {}
+    for g, t in enumerate(edges):
+        members = np.arange(len(tr_arr)) if groups is None else np.flatnonzero(groups == g)
+        if members.size == 0:
+            continue
+        idx = np.resize(members, batch_size)  # [B] global, episodes of bucket g
+        t_pad = tr_arr.t_max if groups is None else t  # the loop's batch_t
+        t0 = time.perf_counter()
+        b = data_mod.prepare_batch(parallel.shard_batch(tr_arr.raw_batch(idx[rows], t_pad), mesh), cfg.vision)
+        with steps_precision():
+            train_step.lower(params, opt_state, b, jax.random.fold_in(rng, 1), cfg, ocfg).compile()
+        secs[f"train_step T={t_pad}"] = time.perf_counter() - t0
+    if len(va_arr):
+        idx, real = next(iter(data_mod.eval_batches(len(va_arr), batch_size)))
+        t0 = time.perf_counter()
+        b = va_arr.raw_batch(idx[rows])
+        b["valid"] = b["valid"] & real[rows, None]
+        if mesh is not None:
+            b = parallel.shard_batch(b, mesh)
+        with steps_precision():
+            eval_step.lower(params, data_mod.prepare_batch(b, cfg.vision), cfg).compile()
+        secs[f"eval_step T={va_arr.t_max}"] = time.perf_counter() - t0
+    return secs
 
 
 def evaluate(params, arrays: data_mod.EpisodeArrays, batch_size: int, cfg: NavigatorConfig,
@@ -438,6 +473,8 @@ def train(
     t_buckets: int = 1,
     matmul_precision: str | None = None,
     language_init: str | None = None,
+    t_bucket_edges: Sequence[int] | None = None,
+    compile_only: bool = False,
 ) -> dict[str, Any]:
     """Train (or resume) a navigator run in ``out_dir``; see the module docstring.
 
@@ -455,7 +492,17 @@ def train(
     when they fit in ``frame_memory_gib`` GiB. Both give the same frames. ``t_buckets``:
     length buckets of the training episodes (``data.bucket_edges``): each batch is padded to
     its bucket's edge instead of the longest episode (1: no buckets; each edge is one more
-    compile of the train step). ``matmul_precision``: see the module docstring."""
+    compile of the train step). ``t_bucket_edges``: these edges instead of the computed ones
+    (``data.check_bucket_edges``; ``t_buckets`` must be 1 or their number). ``matmul_precision``:
+    see the module docstring.
+
+    ``compile_only``: set up as for training, then only compile the programs the run compiles
+    first (each bucket's frames + train step, the validation step: :func:`_compile_programs`)
+    and return ``{"compile_s": {...}}``, training nothing and saving no checkpoint. With JAX's
+    persistent compilation cache on, a later run with the same flags on other data of the same
+    shapes (the same houses for re-rendered frames, the same ``t_max`` / edges) loads them from
+    the cache: the train and validation steps hold no dataset statistic (the depth
+    normalisation is applied by ``data.prepare_batch``, a program of its own)."""
     t_setup = time.perf_counter()
     data_mod.check_t_buckets(t_buckets)  # named before any data loads
     steps_precision = matmul_precision_scope(matmul_precision)
@@ -546,8 +593,15 @@ def train(
     else:
         arrays = data_mod.encode_episodes(episodes, tok, cfg.vision, cfg.language.max_len, t_max)
     tr_arr, va_arr = arrays.take(train_idx), arrays.take(val_idx)
-    edges = data_mod.bucket_edges(tr_arr.lengths, t_buckets, tr_arr.t_max)  # padded lengths
-    groups = data_mod.bucket_groups(tr_arr.lengths, edges) if len(edges) > 1 else None
+    if t_bucket_edges is None:
+        edges = data_mod.bucket_edges(tr_arr.lengths, t_buckets, tr_arr.t_max)  # padded lengths
+        groups = data_mod.bucket_groups(tr_arr.lengths, edges) if len(edges) > 1 else None
+    else:
+        edges = data_mod.check_bucket_edges(t_bucket_edges, int(tr_arr.lengths.max()), tr_arr.t_max)
+        if t_buckets not in (1, len(edges)):
+            raise ValueError(f"t_buckets={t_buckets} with t_bucket_edges={edges}: give 1 or {len(edges)}")
+        t_buckets = len(edges)
+        groups = data_mod.bucket_groups(tr_arr.lengths, edges)
 
     def batch_t(idx: np.ndarray) -> int:  # the padded length of global batch idx
         return tr_arr.t_max if groups is None else edges[int(groups[idx].max())]
@@ -635,6 +689,12 @@ def train(
     if groups is not None:
         todo += f"; length buckets {edges} ({np.bincount(groups).tolist()} episodes)"
     say(f"data ready in {time.perf_counter() - t_setup:.1f} s; {todo}")
+    if compile_only:
+        with prefetch:
+            secs = _compile_programs(params, opt_state, tr_arr, va_arr, edges, groups, batch_size,
+                                     rows, mesh, cfg, ocfg, rng, steps_precision)
+        say("compiled (nothing trained): " + ", ".join(f"{k} {v:.1f} s" for k, v in secs.items()))
+        return {"compile_s": secs, "config": run_cfg}
     t_run, compile_s, compiled_t = time.perf_counter(), 0.0, set()  # steps that compiled
 
     def stop_if_signalled(it: int, saved: str | None = None) -> None:

@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# The chain tools/gpu_r50k.sh starts as its pipeline (from its snapshot of the tree; every
+# variable below comes from there): generate the N training episodes while compiling the
+# training programs ahead, then train, validate and evaluate (tools/gpu_reproduce.sh).
+#   bash tools/gpu_r50k_chain.sh RUN N ITERS
+# Compile-ahead (WARM=1): while the GPU generates (it needs ~5 GiB at B = 4096), the host's idle
+# cores compile each length bucket's train step and the validation step on the committed 869
+# set (the same 64 houses, seed 0) with the run's own flags (`train_navigator --compile-only`,
+# into the pipeline's persistent compilation cache). The run then loads them: the steps hold no
+# dataset statistic, and the fixed edges / --t-max (TRAIN_ARGS) fix every shape
+# (tests/train/test_compile_only.py). Session 39 spent 363 s compiling the three buckets at
+# the start of training. The two processes split the card: GEN_MEM_FRACTION [0.30] and
+# WARM_MEM_FRACTION [0.55]; training and evaluation start after both ended, with the card to
+# themselves. A failed or stopped compile-ahead only costs its time (the run compiles as before).
+# env: WARM [1], WARM_DATA [data/repro/r869/train_869.tgz: a dataset folder or a .tgz of one],
+# WARM_TIMEOUT_S [900]; the rest as gpu_reproduce.sh (NAV, BS, TBUCKETS, TRAIN_PRECISION,
+# TRAIN_ARGS, WORK, ...).
+run=${1:?usage: gpu_r50k_chain.sh RUN N ITERS} n=${2:?N} iters=${3:?ITERS}
+W=${WORK:?WORK} NAV=${NAV:-paper} BS=${BS:-16} TBUCKETS=${TBUCKETS:-1}
+TRAIN_PRECISION=${TRAIN_PRECISION:-tensorfloat32}
+WARM=${WARM:-1} WARM_DATA=${WARM_DATA:-data/repro/r869/train_869.tgz} WARM_TIMEOUT_S=${WARM_TIMEOUT_S:-900}
+mkdir -p "$run"
+
+warm_pid=""
+if [ "$WARM" = 1 ] && [ ! -e "$W/.done_train" ]; then
+  data=$WARM_DATA
+  if [[ $WARM_DATA == *.tgz ]]; then  # the committed set: one dataset folder in the tarball
+    mkdir -p "$W/warm_data"
+    tar xzf "$WARM_DATA" -C "$W/warm_data" || exit 1
+    data=$(dirname "$(ls -d "$W"/warm_data/*/manifest.json | head -1)")
+  fi
+  echo "compile-ahead: $data (log $run/warm.log)"
+  # the run's own train flags (gpu_reproduce.sh's train step), plus --compile-only
+  XLA_PYTHON_CLIENT_MEM_FRACTION=${WARM_MEM_FRACTION:-0.55} timeout "$WARM_TIMEOUT_S" \
+    python -m experiments.train_navigator --data "$data" --out "$W/warm_run" --preset "$NAV" \
+    --iterations "$iters" --batch-size "$BS" --t-buckets "$TBUCKETS" \
+    --matmul-precision "$TRAIN_PRECISION" --no-progress $TRAIN_ARGS --compile-only \
+    > "$run/warm.log" 2>&1 &
+  warm_pid=$!
+fi
+t0=$(date +%s)
+GEN_MEM_FRACTION=${GEN_MEM_FRACTION:-0.30} STEPS=gen bash tools/gpu_reproduce.sh "$run" "$n" "$iters"
+rc=$?
+if [ -n "$warm_pid" ]; then
+  wait "$warm_pid"
+  echo "compile-ahead rc=$? (waited $(( $(date +%s) - t0 )) s from the generation's start): $(tail -1 "$run/warm.log")"
+fi
+[ $rc -eq 0 ] || exit $rc
+STEPS="train eval" bash tools/gpu_reproduce.sh "$run" "$n" "$iters"
