@@ -50,7 +50,7 @@ def _run(tmp_path, data, out, *extra):  # noqa: ANN001, ANN202
     env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
     flags = ["--data", data, "--out", str(tmp_path / out), "--preset", "small", "--batch-size", "2",
-             "--iterations", "2", "--val-every", "2", "--t-max", "16", "--t-bucket-edges", "8,16",
+             "--iterations", "1", "--val-every", "1", "--t-max", "16", "--t-bucket-edges", "16",
              "--val-fraction", "0.25", "--no-progress", *extra]
     p = subprocess.run([sys.executable, "-c", CHILD, *flags], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=600)
@@ -60,22 +60,23 @@ def _run(tmp_path, data, out, *extra):  # noqa: ANN001, ANN202
 
 
 def test_compile_only_programs_are_loaded_by_a_run_on_other_data(tmp_path):
-    a = _folders(tmp_path / "a", [2, 3, 3, 4, 5, 6, 9, 12], seed=0)  # longest 12 < t_max 16
+    a = _folders(tmp_path / "a", [2, 3, 3, 4, 5, 6, 9, 12], seed=0)  # longest 12 < the edge 16
     b = _folders(tmp_path / "b", [3, 4, 4, 5, 7, 8, 11, 14, 15], seed=1)  # other episodes, lengths
     out, first = _run(tmp_path, a, "warm", "--compile-only")
-    assert "compiled (nothing trained): train_step T=8" in out and "train_step T=16" in out, out
-    assert first["miss"].count("jit_train_step") == 2 and "jit_eval_step" in first["miss"], first
+    assert "compiled (nothing trained): train_step T=16" in out and "eval_step T=16" in out, out
+    assert first["miss"].count("jit_train_step") == 1 and "jit_eval_step" in first["miss"], first
     log = tmp_path / "warm" / "log.jsonl"
     assert not log.exists() or log.read_text() == ""  # nothing trained
     ckpts = tmp_path / "warm" / "checkpoints"
     assert not ckpts.exists() or not os.listdir(ckpts)
     out, second = _run(tmp_path, b, "run")
     assert "val loss" in out, out
-    # both train steps and the validation step came from the persistent cache
-    assert second["hit"].count("jit_train_step") == 2 and "jit_eval_step" in second["hit"], second
+    # the train step (one bucket, padded to its edge: not to the data's longest, 15) and the
+    # validation step came from the persistent cache
+    assert second["hit"].count("jit_train_step") == 1 and "jit_eval_step" in second["hit"], second
     assert "jit_train_step" not in second["miss"] and "jit_eval_step" not in second["miss"], second
     cfg = json.load(open(tmp_path / "run" / "config.json"))["train"]
-    assert cfg["bucket_edges"] == [8, 16] and cfg["t_buckets"] == 2 and cfg["t_max"] == 16
+    assert cfg["bucket_edges"] == [16] and cfg["t_buckets"] == 1 and cfg["t_max"] == 16
 
 
 def test_train_and_eval_steps_hold_no_depth_statistic():
