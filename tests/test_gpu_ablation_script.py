@@ -83,3 +83,19 @@ def test_unset_adopt_without_abl_rows_trains_here(tmp_path):
     steps = [line.split()[0] for line in p.stdout.splitlines() if line.startswith("long_horizon.")]
     assert steps[-3:] == ["long_horizon.baseline.train", "long_horizon.dagger.dagger", "long_horizon.dagger.eval"], steps
     assert "long_horizon.baseline.eval" not in steps
+
+
+def test_pipeline_mode_runs_the_ablation_on_between_calls(tmp_path):
+    """PIPELINE=1: the ablation runs as a tools/gpu_pipeline.sh pipeline (from a snapshot of the
+    tree), the call packs as in the plain mode, and a later call reports its status instead of
+    running it again."""
+    env = {"PIPELINE": "1", "POLL_S": "1", "SITE": str(tmp_path / "no_site"), "CACHE": str(tmp_path / "no_cache")}
+    p = run_script(tmp_path, "baseline", **env)
+    assert "gpu_pipeline: pipeline started" in p.stdout and "gpu_pipeline: finished rc=0" in p.stdout, p.stdout
+    assert p.returncode == 0 and "ablation pipeline rc=0" in p.stdout, p.stdout + p.stderr
+    assert "r2r.baseline.eval" in (tmp_path / "run" / "ablation.log").read_text()
+    assert (tmp_path / "work" / "pipeline" / "src" / "tools" / "gpu_ablation.sh").exists()
+    with tarfile.open(tmp_path / "OUT" / "abl.tgz") as t:
+        assert "run/ablation.log" in t.getnames(), t.getnames()
+    p = run_script(tmp_path, "baseline", **env)
+    assert "finished in an earlier call (rc=0)" in p.stdout and "ablation pipeline rc=0" in p.stdout, p.stdout

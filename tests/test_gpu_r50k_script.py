@@ -13,9 +13,10 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "tools", "gpu_r50k.sh")
-# the stand-in chain: where it runs and the flags it was given, then a wait and exit 3
+# the stand-in chain: where it runs and the flags it was given, then a wait for WORK/go (and
+# 2 s more, so the call after it still finds it running) and exit 3
 CHAIN = ('pwd > "$RUN/where.log"; echo "$TRAIN_ARGS|$GEN_ARGS|$TBUCKETS|$AGENTS." >> "$RUN/where.log"; '
-         'while [ ! -e "$WORK/go" ]; do sleep 0.1; done; echo chain done > "$RUN/chain.log"; exit 3')
+         'while [ ! -e "$WORK/go" ]; do sleep 0.1; done; sleep 2; echo chain done > "$RUN/chain.log"; exit 3')
 
 
 def call(tmp_path, wait_s: str, out: str, **env: str) -> subprocess.CompletedProcess:

@@ -26,6 +26,10 @@
 # The carry is capped at 64 MiB: move .whl/mujoco_studio-*.whl and .whl/pyopengl-*.whl aside for
 # the call (nothing run here imports them; NOTES.md, session 33) and carry at most two abl_rows
 # rows (4.3 MB each; tracked files 39.3 MB + wheels 18.9 MB in session 36).
+# PIPELINE=1: the ablation instead runs as one tools/gpu_pipeline.sh pipeline (WORK/pipeline)
+# that goes on between calls on the warm machine, no step stopped at a call boundary; each call
+# watches it for TIMEOUT_S seconds (540 by default: room for the install and the tarball in a
+# 600-s call), then packs as below. Call again at once while it says "still running".
 set -u
 OUT=${1:?usage: gpu_ablation.sh OUT ROWS [TIMEOUT_S]}
 ROWS=${2:?usage: gpu_ablation.sh OUT ROWS [TIMEOUT_S]}
@@ -69,12 +73,19 @@ case ",$TASKS," in *,long_horizon,*)
   unpack_set data/repro/lh869 train_869 long_horizon_train
   unpack_set data/repro/lh869 eval_1000 long_horizon_eval ;;
 esac
-timeout -k "${KILL_S:-60}" "$TIMEOUT_S" python -m experiments.ablation --out "$RUN" --work "$WORK" --tasks "$TASKS" \
-  --rows "$ROWS" --preset small --world paper --train-episodes 869 \
-  --eval-episodes "${EVAL_EPISODES:-1000}" --train-houses 64 --eval-houses 16 \
-  --eval-batch "${EVAL_BATCH:-1024}" --matmul-precision tensorfloat32 --t-buckets 3 \
-  ${ADOPT:+--adopt "$ADOPT"} ${DRY:+--dry-run} ${EXTRA:-} > "$RUN/ablation.log" 2>&1
-echo "ablation rc=$?"
+abl=(python -m experiments.ablation --out "$RUN" --work "$WORK" --tasks "$TASKS"
+  --rows "$ROWS" --preset small --world paper --train-episodes 869
+  --eval-episodes "${EVAL_EPISODES:-1000}" --train-houses 64 --eval-houses 16
+  --eval-batch "${EVAL_BATCH:-1024}" --matmul-precision tensorfloat32 --t-buckets 3
+  ${ADOPT:+--adopt "$ADOPT"} ${DRY:+--dry-run} ${EXTRA:-})
+if [ -n "${PIPELINE:-}" ]; then  # the ablation runs on between calls; TIMEOUT_S is the watch
+  bash tools/gpu_pipeline.sh "$WORK/pipeline" "$TIMEOUT_S" \
+    "$(printf '%q ' "${abl[@]}") >> $(printf '%q' "$RUN/ablation.log") 2>&1" "$RUN/logs"
+  echo "ablation pipeline rc=$?"
+else
+  timeout -k "${KILL_S:-60}" "$TIMEOUT_S" "${abl[@]}" > "$RUN/ablation.log" 2>&1
+  echo "ablation rc=$?"
+fi
 # DAgger runs live in WORK, and their checkpoints hold the 2.5 GiB buffer: their logs and a
 # params-only copy of the newest checkpoint as checkpoints/best (manifest, params, config: enough
 # for `evaluate --checkpoint dagger_copy/<run>`, not to resume; checkpoint.verify(opt_state=False);
