@@ -51,7 +51,7 @@ def test_chain_runs_on_between_calls_and_its_status_comes_back(tmp_path):
     p = call(tmp_path, "30", "out2")
     assert f"is running (pid {pid}): watching it" in p.stdout, p.stdout
     assert p.returncode == 3 and "finished rc=3" in p.stdout, p.stdout
-    assert {"run/chain.log", "run/pipeline.log"} <= set(names(tmp_path / "out2" / "r50k.tgz"))
+    assert {"run/chain.log", "run/pipeline.out"} <= set(names(tmp_path / "out2" / "r50k.tgz"))
 
     p = call(tmp_path, "30", "out3")  # nothing started again: the status is reported
     assert p.returncode == 3 and "finished in an earlier call (rc=3)" in p.stdout, p.stdout

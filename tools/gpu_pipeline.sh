@@ -15,14 +15,19 @@
 # because every later call copies the tree again, reinstalls /tmp/site and re-seeds /tmp/jaxcache
 # under it: PYTHONPATH and JAX_COMPILATION_CACHE_DIR point there; the rest of the environment is
 # the caller's. DIR/log is its output (DIR/../<name>.prev.log keeps a restarted chain's old one).
+# The chain is identified by its command line (DIR/chain): another one in the same DIR starts
+# anew once the first has finished (refused while it runs); RESTART=1 runs a finished one again.
 # POLL_S [10]. Users: tools/gpu_r50k.sh (issue 6's 50k row), tools/gpu_ablation.sh PIPELINE=1
 # (issue 7's rows). Tests: tests/test_gpu_r50k_script.py, tests/test_gpu_ablation_script.py.
+set -o pipefail
 P=${1:?usage: gpu_pipeline.sh DIR WAIT_S CHAIN [LOGDIR]}
 WAIT_S=${2:?usage: gpu_pipeline.sh DIR WAIT_S CHAIN [LOGDIR]}
 CHAIN=${3:?usage: gpu_pipeline.sh DIR WAIT_S CHAIN [LOGDIR]}
 LOGDIR=${4:-$P}
 SITE=${SITE:-/tmp/site} CACHE=${CACHE:-/tmp/jaxcache} POLL_S=${POLL_S:-10}
 root=$(cd "$(dirname "$0")/.." && pwd)
+P=$(realpath -m "$P") LOGDIR=$(realpath -m "$LOGDIR")  # the chain runs from elsewhere
+case "$P/" in "$root"/*) echo "gpu_pipeline: DIR=$P is inside the tree it snapshots: give one outside $root"; exit 2 ;; esac
 t0=$(date +%s)
 for v in WAIT_S POLL_S; do
   [[ ${!v} =~ ^[0-9]+$ ]] || { echo "gpu_pipeline: $v=${!v}: must be a whole number"; exit 2; }
@@ -32,12 +37,20 @@ done
 alive() { [ -f "$P/pid" ] && kill -0 "$(cat "$P/pid")" 2>/dev/null; }
 
 start() {  # snapshot the tree, the wheels and the cache; start the chain in its own session
+  local keep=$P.jaxcache.keep  # a restarted chain keeps what it compiled / autotuned so far
   [ -f "$P/log" ] && mv "$P/log" "$(dirname "$P")/$(basename "$P").prev.log"
-  rm -rf "$P" && mkdir -p "$P/src" "$P/jaxcache"
-  tar cf - -C "$root" --exclude=./.whl --exclude=./.git --exclude=./.venv . | tar xf - -C "$P/src" || return 1
+  rm -rf "$keep" && { [ -d "$P/jaxcache" ] && mv "$P/jaxcache" "$keep"; }
+  rm -rf "$P" && mkdir -p "$P/src" "$P/jaxcache" || return 1
+  tar cf - -C "$root" --exclude=./.whl --exclude=./.git --exclude=./.venv . | tar xf - -C "$P/src" \
+    || { echo "gpu_pipeline: the snapshot of $root failed"; return 1; }
   local pypath=$P/src
-  if [ -d "$SITE" ]; then cp -a "$SITE" "$P/site" && pypath=$P/site:$P/src; fi
-  [ -d "$CACHE" ] && cp -a "$CACHE/." "$P/jaxcache/"
+  if [ -d "$SITE" ]; then
+    cp -a "$SITE" "$P/site" || { echo "gpu_pipeline: the copy of $SITE failed"; return 1; }
+    pypath=$P/site:$P/src
+  fi
+  [ -d "$CACHE" ] && { cp -a "$CACHE/." "$P/jaxcache/" || return 1; }
+  [ -d "$keep" ] && { cp -a "$keep/." "$P/jaxcache/" && rm -rf "$keep" || return 1; }
+  printf '%s' "$CHAIN" > "$P/chain"
   PYTHONPATH=$pypath JAX_COMPILATION_CACHE_DIR=$P/jaxcache P=$P CHAIN=$CHAIN \
     setsid bash -c 'echo $$ > "$P/pid"; cd "$P/src" && (eval "$CHAIN"); echo $? > "$P/rc.tmp"; mv "$P/rc.tmp" "$P/rc"' \
     > "$P/log" 2>&1 < /dev/null &
@@ -45,7 +58,19 @@ start() {  # snapshot the tree, the wheels and the cache; start the chain in its
   echo "gpu_pipeline: the pipeline did not start (no pid in $P)"; return 1
 }
 
-if [ -f "$P/rc" ]; then
+same_chain() { [ -f "$P/chain" ] && [ "$(cat "$P/chain")" = "$CHAIN" ]; }
+if alive && ! same_chain; then
+  echo "gpu_pipeline: $P runs another chain (pid $(cat "$P/pid")): $(cat "$P/chain" 2>/dev/null)"
+  echo "gpu_pipeline: refusing to start: $CHAIN"; exit 2
+fi
+why=""
+[ -f "$P/rc" ] && ! same_chain && why="another chain finished here (rc=$(cat "$P/rc"))"
+[ -f "$P/rc" ] && same_chain && [ -n "${RESTART:-}" ] && why="RESTART=1 (it finished with rc=$(cat "$P/rc"))"
+if [ -n "$why" ]; then
+  echo "gpu_pipeline: $why: starting this chain"
+  start || exit 1
+  echo "gpu_pipeline: pipeline started (pid $(cat "$P/pid")), log $P/log"
+elif [ -f "$P/rc" ]; then
   echo "gpu_pipeline: the pipeline finished in an earlier call (rc=$(cat "$P/rc"))"
 elif alive; then
   echo "gpu_pipeline: the pipeline is running (pid $(cat "$P/pid")): watching it"

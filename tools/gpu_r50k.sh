@@ -62,7 +62,7 @@ bash "$root/tools/gpu_pipeline.sh" "$W/pipeline" "$WAIT_S" \
   "${R50K_PIPELINE:-bash tools/gpu_r50k_chain.sh '$R' '$N' '$ITERS'}" "$R"
 rc=$?
 # what exists now -> OUT: the run folder without the shards, the autotune results
-cp "$W/pipeline/log" "$R/pipeline.log" 2>/dev/null
+cp "$W/pipeline/log" "$R/pipeline.out" 2>/dev/null  # not *.log: the watch tails those
 tar czf "$out/r50k.tgz" --exclude=datasets -C "$(dirname "$R")" "$(basename "$R")"
 if [ -d "$W/pipeline/jaxcache/xla_gpu_per_fusion_autotune_cache_dir" ]; then
   tar czf "$out/autotune_${VLN_GPU:-gpu}.tgz" -C "$W/pipeline/jaxcache" xla_gpu_per_fusion_autotune_cache_dir

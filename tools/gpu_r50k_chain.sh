@@ -22,28 +22,38 @@ WARM=${WARM:-1} WARM_DATA=${WARM_DATA:-data/repro/r869/train_869.tgz} WARM_TIMEO
 mkdir -p "$run"
 
 warm_pid=""
-if [ "$WARM" = 1 ] && [ ! -e "$W/.done_train" ]; then
+if [ "$WARM" = 1 ] && [ ! -e "$W/.done_gen_train" ]; then  # nothing to overlap once generated
   data=$WARM_DATA
   if [[ $WARM_DATA == *.tgz ]]; then  # the committed set: one dataset folder in the tarball
     mkdir -p "$W/warm_data"
-    tar xzf "$WARM_DATA" -C "$W/warm_data" || exit 1
-    data=$(dirname "$(ls -d "$W"/warm_data/*/manifest.json | head -1)")
+    tar xzf "$WARM_DATA" -C "$W/warm_data" && data=$(dirname "$(ls -d "$W"/warm_data/*/manifest.json | head -1)") \
+      || data=""
   fi
-  echo "compile-ahead: $data (log $run/warm.log)"
-  # the run's own train flags (gpu_reproduce.sh's train step), plus --compile-only
-  XLA_PYTHON_CLIENT_MEM_FRACTION=${WARM_MEM_FRACTION:-0.55} timeout "$WARM_TIMEOUT_S" \
-    python -m experiments.train_navigator --data "$data" --out "$W/warm_run" --preset "$NAV" \
-    --iterations "$iters" --batch-size "$BS" --t-buckets "$TBUCKETS" \
-    --matmul-precision "$TRAIN_PRECISION" --no-progress $TRAIN_ARGS --compile-only \
-    > "$run/warm.log" 2>&1 &
-  warm_pid=$!
+  if [ -n "$data" ] && [ -f "$data/manifest.json" ]; then
+    echo "compile-ahead: $data (log $run/warm.log)"
+    # the run's own train flags (gpu_reproduce.sh's train step), plus --compile-only
+    XLA_PYTHON_CLIENT_MEM_FRACTION=${WARM_MEM_FRACTION:-0.55} timeout "$WARM_TIMEOUT_S" \
+      python -m experiments.train_navigator --data "$data" --out "$W/warm_run" --preset "$NAV" \
+      --iterations "$iters" --batch-size "$BS" --t-buckets "$TBUCKETS" \
+      --matmul-precision "$TRAIN_PRECISION" --no-progress $TRAIN_ARGS --compile-only \
+      > "$run/warm.log" 2>&1 &
+    warm_pid=$!
+  else
+    echo "compile-ahead: skipped, no dataset at WARM_DATA=$WARM_DATA"
+  fi
 fi
 t0=$(date +%s)
 GEN_MEM_FRACTION=${GEN_MEM_FRACTION:-0.30} STEPS=gen bash tools/gpu_reproduce.sh "$run" "$n" "$iters"
 rc=$?
 if [ -n "$warm_pid" ]; then
+  [ $rc -eq 0 ] || kill "$warm_pid" 2>/dev/null  # no training follows a failed generation
   wait "$warm_pid"
   echo "compile-ahead rc=$? (waited $(( $(date +%s) - t0 )) s from the generation's start): $(tail -1 "$run/warm.log")"
 fi
 [ $rc -eq 0 ] || exit $rc
 STEPS="train eval" bash tools/gpu_reproduce.sh "$run" "$n" "$iters"
+# gpu_reproduce.sh's status is its last line's: the markers say whether training and the
+# navigator's evaluation finished
+for m in train eval_navigator; do
+  [ -e "$W/.done_$m" ] || { echo "gpu_r50k_chain: $m did not finish (no $W/.done_$m)"; exit 1; }
+done

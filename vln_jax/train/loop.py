@@ -59,6 +59,7 @@ Returns a dict with ``params``, ``opt_state``, ``history`` (train records), ``va
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -128,11 +129,15 @@ def _compile_programs(params, opt_state, tr_arr: data_mod.EpisodeArrays, va_arr:
     """``train(compile_only=True)``: build one batch per bucket edge the way the loop does (the
     frames re-rendered or gathered, ``prepare_batch``) and compile :func:`train_step` for it,
     then :func:`eval_step` for the first validation batch (:func:`evaluate`'s layout); seconds
-    per program (frames and preparation included). A bucket with no training episode is
-    skipped (no batch of it is ever drawn)."""
+    per program (frames and preparation included). A bucket with no training episode gets a
+    batch of shorter ones padded to its edge (skipped only when there are none)."""
     secs: dict[str, float] = {}
     for g, t in enumerate(edges):
+        # bucket g's episodes, else shorter ones padded to its edge (the run on other data may
+        # draw a bucket this data leaves empty)
         members = np.arange(len(tr_arr)) if groups is None else np.flatnonzero(groups == g)
+        if groups is not None and members.size == 0:
+            members = np.flatnonzero(groups < g)
         if members.size == 0:
             continue
         idx = np.resize(members, batch_size)  # [B] global, episodes of bucket g
@@ -149,16 +154,19 @@ def _compile_programs(params, opt_state, tr_arr: data_mod.EpisodeArrays, va_arr:
         b["valid"] = b["valid"] & real[rows, None]
         if mesh is not None:
             b = parallel.shard_batch(b, mesh)
+        x = data_mod.prepare_batch(b, cfg.vision)
         with steps_precision():
-            eval_step.lower(params, data_mod.prepare_batch(b, cfg.vision), cfg).compile()
+            eval_step.lower(params, x, cfg).compile()
         secs[f"eval_step T={va_arr.t_max}"] = time.perf_counter() - t0
     return secs
 
 
 def evaluate(params, arrays: data_mod.EpisodeArrays, batch_size: int, cfg: NavigatorConfig,
-             mesh=None) -> dict:
+             mesh=None, precision=contextlib.nullcontext) -> dict:
     """Validation loss / accuracy / confusion over every episode of ``arrays`` (batches padded
-    with masked repeats); with ``mesh``, each batch is sharded over it (as in training)."""
+    with masked repeats); with ``mesh``, each batch is sharded over it (as in training).
+    ``precision``: the context the validation step runs in (``matmul_precision_scope``); the
+    frames (re-rendered or gathered) and their preprocessing run outside it, as in training."""
     a = cfg.num_actions
     ce, nv, nc, conf = 0.0, 0, 0, np.zeros((a, a), np.int64)
     rows = slice(None) if mesh is None else parallel.local_slice(batch_size, mesh)
@@ -167,7 +175,9 @@ def evaluate(params, arrays: data_mod.EpisodeArrays, batch_size: int, cfg: Navig
         b["valid"] = b["valid"] & real[rows, None]  # padding episodes count nowhere
         if mesh is not None:
             b = parallel.shard_batch(b, mesh)
-        o = jax.device_get(eval_step(params, data_mod.prepare_batch(b, cfg.vision), cfg))
+        x = data_mod.prepare_batch(b, cfg.vision)
+        with precision():
+            o = jax.device_get(eval_step(params, x, cfg))
         ce += float(o["ce_sum"])
         nv += int(o["n_valid"])
         nc += int(o["n_correct"])
@@ -730,8 +740,7 @@ def train(
                                    compile_s, len(compiled_t)))
             stop_if_signalled(it)  # before a validation that may be due
             if it % val_every == 0 or it == iterations:
-                with steps_precision():
-                    val = evaluate(params, va_arr, batch_size, cfg, mesh)
+                val = evaluate(params, va_arr, batch_size, cfg, mesh, steps_precision)
                 vrec = {"kind": "val", "iter": it, "loss": val["loss"], "accuracy": val["accuracy"]}
                 recs.append(vrec)
                 logf.write(json.dumps(vrec) + "\n")
@@ -745,8 +754,7 @@ def train(
         bar.close()
 
     if val is None:
-        with steps_precision():
-            val = evaluate(params, va_arr, batch_size, cfg, mesh)
+        val = evaluate(params, va_arr, batch_size, cfg, mesh, steps_precision)
     val["summary"] = summarise_confusion(val["confusion"], names)  # majority floor, collapse
     warning = collapse_warning(val["summary"])
     if warning and lead:
