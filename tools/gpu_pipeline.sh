@@ -41,8 +41,14 @@ start() {  # snapshot the tree, the wheels and the cache; start the chain in its
   [ -f "$P/log" ] && mv "$P/log" "$(dirname "$P")/$(basename "$P").prev.log"
   rm -rf "$keep" && { [ -d "$P/jaxcache" ] && mv "$P/jaxcache" "$keep"; }
   rm -rf "$P" && mkdir -p "$P/src" "$P/jaxcache" || return 1
-  tar cf - -C "$root" --exclude=./.whl --exclude=./.git --exclude=./.venv . | tar xf - -C "$P/src" \
-    || { echo "gpu_pipeline: the snapshot of $root failed"; return 1; }
+  # caches are left out (a test run may be writing its .jax_cache); tar's status 1 means a
+  # file changed while read, which a snapshot of a tree in use may meet: only 2 is a failure
+  tar cf - -C "$root" --warning=no-file-changed --exclude=./.whl --exclude=./.git --exclude=./.venv \
+    --exclude=./.jax_cache --exclude=./.pytest_cache --exclude=./.ruff_cache --exclude=__pycache__ . | tar xf - -C "$P/src"
+  local st=("${PIPESTATUS[@]}")
+  if [ "${st[0]}" -gt 1 ] || [ "${st[1]}" -ne 0 ]; then
+    echo "gpu_pipeline: the snapshot of $root failed (tar ${st[*]})"; return 1
+  fi
   local pypath=$P/src
   if [ -d "$SITE" ]; then
     cp -a "$SITE" "$P/site" || { echo "gpu_pipeline: the copy of $SITE failed"; return 1; }

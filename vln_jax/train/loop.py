@@ -122,43 +122,48 @@ def eval_step(params, b, cfg: NavigatorConfig):
     return {k: out[k] for k in ("ce_sum", "n_valid", "n_correct", "confusion")}
 
 
-def _compile_programs(params, opt_state, tr_arr: data_mod.EpisodeArrays, va_arr: data_mod.EpisodeArrays,
-                      edges: list[int], groups: np.ndarray | None, batch_size: int, rows: slice,
+def _compile_programs(params, opt_state, fetch, edges: list[int], groups: np.ndarray | None,
+                      n_train: int, va_arr: data_mod.EpisodeArrays, batch_size: int, rows: slice,
                       mesh, cfg: NavigatorConfig, ocfg: OptimConfig, rng: jax.Array,
                       steps_precision) -> dict[str, float]:
-    """``train(compile_only=True)``: build one batch per bucket edge the way the loop does (the
-    frames re-rendered or gathered, ``prepare_batch``) and compile :func:`train_step` for it,
-    then :func:`eval_step` for the first validation batch (:func:`evaluate`'s layout); seconds
-    per program (frames and preparation included). A bucket with no training episode gets a
-    batch of shorter ones padded to its edge (skipped only when there are none)."""
+    """``train(compile_only=True)``: build one batch per bucket edge with the loop's own
+    ``fetch(idx [B] global, t)`` (frames re-rendered or gathered, sharded) and
+    ``prepare_batch``, and compile :func:`train_step` for it; then :func:`eval_step` for the
+    first validation batch (:func:`_val_batch`, as :func:`evaluate` builds it). Seconds per
+    program (frames and preparation included). A bucket with no training episode gets a batch
+    of shorter ones padded to its edge (the run on other data may draw it); none at all: skipped."""
     secs: dict[str, float] = {}
     for g, t in enumerate(edges):
-        # bucket g's episodes, else shorter ones padded to its edge (the run on other data may
-        # draw a bucket this data leaves empty)
-        members = np.arange(len(tr_arr)) if groups is None else np.flatnonzero(groups == g)
+        members = np.arange(n_train) if groups is None else np.flatnonzero(groups == g)
         if groups is not None and members.size == 0:
             members = np.flatnonzero(groups < g)
         if members.size == 0:
             continue
-        idx = np.resize(members, batch_size)  # [B] global, episodes of bucket g
-        t_pad = tr_arr.t_max if groups is None else t  # the loop's batch_t
+        idx = np.resize(members, batch_size)  # [B] global
         t0 = time.perf_counter()
-        b = data_mod.prepare_batch(parallel.shard_batch(tr_arr.raw_batch(idx[rows], t_pad), mesh), cfg.vision)
+        b = data_mod.prepare_batch(fetch(idx, t), cfg.vision)
         with steps_precision():
             train_step.lower(params, opt_state, b, jax.random.fold_in(rng, 1), cfg, ocfg).compile()
-        secs[f"train_step T={t_pad}"] = time.perf_counter() - t0
+        secs[f"train_step T={t}"] = time.perf_counter() - t0
     if len(va_arr):
         idx, real = next(iter(data_mod.eval_batches(len(va_arr), batch_size)))
         t0 = time.perf_counter()
-        b = va_arr.raw_batch(idx[rows])
-        b["valid"] = b["valid"] & real[rows, None]
-        if mesh is not None:
-            b = parallel.shard_batch(b, mesh)
-        x = data_mod.prepare_batch(b, cfg.vision)
+        x = _val_batch(va_arr, idx, real, rows, mesh, cfg)
         with steps_precision():
             eval_step.lower(params, x, cfg).compile()
         secs[f"eval_step T={va_arr.t_max}"] = time.perf_counter() - t0
     return secs
+
+
+def _val_batch(arrays: data_mod.EpisodeArrays, idx: np.ndarray, real: np.ndarray, rows: slice, mesh,
+               cfg: NavigatorConfig) -> dict[str, jax.Array]:
+    """One validation batch (global ``idx`` [B], ``real`` [B] False for padding repeats): this
+    process's rows, sharded over ``mesh`` (None: unsharded), preprocessed."""
+    b = arrays.raw_batch(idx[rows])
+    b["valid"] = b["valid"] & real[rows, None]  # padding episodes count nowhere
+    if mesh is not None:
+        b = parallel.shard_batch(b, mesh)
+    return data_mod.prepare_batch(b, cfg.vision)
 
 
 def evaluate(params, arrays: data_mod.EpisodeArrays, batch_size: int, cfg: NavigatorConfig,
@@ -171,11 +176,7 @@ def evaluate(params, arrays: data_mod.EpisodeArrays, batch_size: int, cfg: Navig
     ce, nv, nc, conf = 0.0, 0, 0, np.zeros((a, a), np.int64)
     rows = slice(None) if mesh is None else parallel.local_slice(batch_size, mesh)
     for idx, real in data_mod.eval_batches(len(arrays), batch_size):
-        b = arrays.raw_batch(idx[rows])
-        b["valid"] = b["valid"] & real[rows, None]  # padding episodes count nowhere
-        if mesh is not None:
-            b = parallel.shard_batch(b, mesh)
-        x = data_mod.prepare_batch(b, cfg.vision)
+        x = _val_batch(arrays, idx, real, rows, mesh, cfg)
         with precision():
             o = jax.device_get(eval_step(params, x, cfg))
         ce += float(o["ce_sum"])
@@ -689,9 +690,11 @@ def train(
     val = None
     # the next batch's gather and transfer overlap this step (one process: multi-host
     # transfers stay on the main thread)
+    def fetch(g: np.ndarray, t: int) -> dict[str, jax.Array]:  # global batch g padded to t
+        return parallel.shard_batch(tr_arr.raw_batch(g[rows], t), mesh)
+
     prefetch = data_mod.Prefetcher(  # keyed by the global batch: every process pads to one T
-        lambda g: parallel.shard_batch(tr_arr.raw_batch(g[rows], batch_t(g)), mesh),
-        enabled=jax.process_count() == 1)
+        lambda g: fetch(g, batch_t(g)), enabled=jax.process_count() == 1)
     say = print if lead and not progress else (lambda *_: None)  # plain lines without a bar
     every = max(1, (iterations - start) // 20)  # ~20 lines per run, and the first step
     todo = (f"iterations {start + 1}-{iterations}" if start < iterations else
@@ -701,8 +704,10 @@ def train(
     say(f"data ready in {time.perf_counter() - t_setup:.1f} s; {todo}")
     if compile_only:
         with prefetch:
-            secs = _compile_programs(params, opt_state, tr_arr, va_arr, edges, groups, batch_size,
-                                     rows, mesh, cfg, ocfg, rng, steps_precision)
+            # the padded lengths batch_t gives: each edge, or t_max without buckets
+            pads = edges if groups is not None else [tr_arr.t_max]
+            secs = _compile_programs(params, opt_state, fetch, pads, groups, len(tr_arr), va_arr,
+                                     batch_size, rows, mesh, cfg, ocfg, rng, steps_precision)
         say("compiled (nothing trained): " + ", ".join(f"{k} {v:.1f} s" for k, v in secs.items()))
         return {"compile_s": secs, "config": run_cfg}
     t_run, compile_s, compiled_t = time.perf_counter(), 0.0, set()  # steps that compiled
