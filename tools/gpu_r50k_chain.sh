@@ -12,12 +12,12 @@
 # the start of training. The two processes split the card: GEN_MEM_FRACTION [0.30] and
 # WARM_MEM_FRACTION [0.55]; training and evaluation start after both ended, with the card to
 # themselves. A failed or stopped compile-ahead only costs its time (the run compiles as before).
-# env: WARM [1], WARM_DATA [data/repro/r869/train_869.tgz: a dataset folder or a .tgz of one],
-# WARM_TIMEOUT_S [900]; the rest as gpu_reproduce.sh (NAV, BS, TBUCKETS, TRAIN_PRECISION,
-# TRAIN_ARGS, WORK, ...).
+# The compile-ahead is gpu_reproduce.sh's warm step, which runs the train step's own command
+# line with --compile-only. env: WARM [1], WARM_DATA [data/repro/r869/train_869.tgz: a dataset
+# folder or a .tgz of one], WARM_TIMEOUT_S [900]; the rest as gpu_reproduce.sh (NAV, BS,
+# TBUCKETS, TRAIN_PRECISION, TRAIN_ARGS, WORK, ...).
 run=${1:?usage: gpu_r50k_chain.sh RUN N ITERS} n=${2:?N} iters=${3:?ITERS}
-W=${WORK:?WORK} NAV=${NAV:-paper} BS=${BS:-16} TBUCKETS=${TBUCKETS:-1}
-TRAIN_PRECISION=${TRAIN_PRECISION:-tensorfloat32}
+W=${WORK:?WORK}
 WARM=${WARM:-1} WARM_DATA=${WARM_DATA:-data/repro/r869/train_869.tgz} WARM_TIMEOUT_S=${WARM_TIMEOUT_S:-900}
 mkdir -p "$run"
 
@@ -31,12 +31,9 @@ if [ "$WARM" = 1 ] && [ ! -e "$W/.done_gen_train" ]; then  # nothing to overlap 
   fi
   if [ -n "$data" ] && [ -f "$data/manifest.json" ]; then
     echo "compile-ahead: $data (log $run/warm.log)"
-    # the run's own train flags (gpu_reproduce.sh's train step), plus --compile-only
-    XLA_PYTHON_CLIENT_MEM_FRACTION=${WARM_MEM_FRACTION:-0.55} timeout "$WARM_TIMEOUT_S" \
-      python -m experiments.train_navigator --data "$data" --out "$W/warm_run" --preset "$NAV" \
-      --iterations "$iters" --batch-size "$BS" --t-buckets "$TBUCKETS" \
-      --matmul-precision "$TRAIN_PRECISION" --no-progress $TRAIN_ARGS --compile-only \
-      > "$run/warm.log" 2>&1 &
+    # DEADLINE_S: gpu_reproduce.sh's own timeout, which signals the python process itself
+    WARM_DATA=$data WARM_MEM_FRACTION=${WARM_MEM_FRACTION:-0.55} STEPS=warm DEADLINE_S=$WARM_TIMEOUT_S \
+      bash tools/gpu_reproduce.sh "$run" "$n" "$iters" &
     warm_pid=$!
   else
     echo "compile-ahead: skipped, no dataset at WARM_DATA=$WARM_DATA"
@@ -46,7 +43,8 @@ t0=$(date +%s)
 GEN_MEM_FRACTION=${GEN_MEM_FRACTION:-0.30} STEPS=gen bash tools/gpu_reproduce.sh "$run" "$n" "$iters"
 rc=$?
 if [ -n "$warm_pid" ]; then
-  [ $rc -eq 0 ] || kill "$warm_pid" 2>/dev/null  # no training follows a failed generation
+  # no training follows a failed generation: stop the compile-ahead (its python, by its flags)
+  [ $rc -eq 0 ] || pkill -TERM -f -- "--out $W/warm_run --compile-only"
   wait "$warm_pid"
   echo "compile-ahead rc=$? (waited $(( $(date +%s) - t0 )) s from the generation's start): $(tail -1 "$run/warm.log")"
 fi

@@ -32,6 +32,9 @@
 # The generated shards (a few MB: poses and labels, frames are re-rendered) are copied to
 # OUT/datasets with their .done markers, so a later call can carry them and skip generation:
 # WORK=<carried copy> STEPS="train eval".
+# STEPS=warm (not in the default): `train_navigator --compile-only` with the train step's own
+# flags on WARM_DATA (XLA_PYTHON_CLIENT_MEM_FRACTION: WARM_MEM_FRACTION), so a train step that
+# follows loads its programs from the persistent cache (gpu_r50k_chain.sh runs it beside gen).
 # STEPS [gen train eval]: the parts to run; a part that finished (a .done marker in WORK) is
 # skipped, so on a warm machine (WORK survives between calls) a second call goes on where the
 # first stopped: e.g. STEPS="gen train" then STEPS=eval. Only 8 files come back from $OUT, so
@@ -97,10 +100,16 @@ if wants gen; then
   gen gen_train "$n" "$train" 0 "$TRAIN_HOUSES" || exit 1
   gen gen_unseen "$E" "$unseen" 1 "$EVAL_HOUSES" || exit 1
 fi
+# the training command less --data / --out: the train step's, and the warm step's (which must
+# compile the very programs the train step then loads from the cache)
+train_cmd=(python -m experiments.train_navigator --preset "$NAV" --iterations "$iters" --batch-size "$BS"
+  --t-buckets "$TBUCKETS" --matmul-precision "$TRAIN_PRECISION" --no-progress $TRAIN_ARGS)
+if wants warm; then  # WARM_DATA: another dataset of the same shapes (gpu_r50k_chain.sh)
+  step warm env XLA_PYTHON_CLIENT_MEM_FRACTION="${WARM_MEM_FRACTION:-$XLA_PYTHON_CLIENT_MEM_FRACTION}" \
+    "${train_cmd[@]}" --data "${WARM_DATA:?STEPS=warm needs WARM_DATA}" --out "$WORK/warm_run" --compile-only
+fi
 if wants train; then
-  step train python -m experiments.train_navigator --data "$train" --out "$run" --preset "$NAV" \
-    --iterations "$iters" --batch-size "$BS" --t-buckets "$TBUCKETS" \
-    --matmul-precision "$TRAIN_PRECISION" --no-progress $TRAIN_ARGS
+  step train "${train_cmd[@]}" --data "$train" --out "$run"
   mkdir -p "$out/train"
   for f in log.jsonl loss.png actions.png confusion.json config.json; do
     cp "$run/$f" "$out/train/" 2>/dev/null
