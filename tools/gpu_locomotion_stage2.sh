@@ -14,6 +14,13 @@
 # Writes under OUT: train.log (with /usr/bin/time's wall clock), log.jsonl, reward.png,
 # policy.config.json, train_state.npz, snapshots/, probe.log / probe.json, best_policy.npz,
 # quality.log and the quality JSON.
+# PIPELINE=1: the whole run (PHASE as set) goes on between calls as one tools/gpu_pipeline.sh
+# pipeline on the warm machine (WORK [/tmp/loco_work]/pipeline), writing under WORK/out; each call
+# watches it for WAIT_S [540] seconds and copies what WORK/out holds so far to OUT. So a training
+# longer than one call (issue 3's from-scratch run may take its whole 15 min) is not cut at a
+# call boundary. Call again at once while it says "still running". The knobs above that are set
+# go into the chain's command line, which names the run (gpu_pipeline.sh: another one starts
+# anew only after it finished). Test: tests/test_gpu_locomotion_script.py.
 set -u
 OUT=${1:?usage: gpu_locomotion_stage2.sh OUT}
 STATE=${STATE:-bench/results/raw/session27/locomotion_scratch/stage1/train_state.npz}
@@ -21,6 +28,23 @@ RUN=${RUN:-/tmp/stage2}
 PHASE=${PHASE:-all}
 case "$PHASE" in all|train|pick) ;; *) echo "PHASE=$PHASE: must be all, train or pick"; exit 2;; esac
 mkdir -p "$OUT"
+if [ -n "${PIPELINE:-}" ]; then
+  WORK=${WORK:-/tmp/loco_work}
+  mkdir -p "$WORK/out"
+  knobs=()
+  for v in STATE STEPS EVALS TRAIN_S SYMMETRY NAV_WEIGHTS TRAIN_ARGS PROBE_ENVS PROBE_S Q_ENVS \
+           Q_SECONDS Q_HOUSES Q_S CONDITIONS RUN PHASE; do
+    [ -n "${!v+x}" ] && knobs+=("$v=${!v}")
+  done
+  chain="env $(printf '%q ' "${knobs[@]}")PIPELINE= bash tools/gpu_locomotion_stage2.sh"
+  chain+=" $(printf '%q' "$WORK/out") > $(printf '%q' "$WORK/out/stage2.log") 2>&1"
+  bash tools/gpu_pipeline.sh "$WORK/pipeline" "${WAIT_S:-540}" "$chain" "$WORK/out"
+  rc=$?
+  cp -r "$WORK/out/." "$OUT/"
+  echo "locomotion pipeline rc=$rc"
+  tail -12 "$WORK/out/stage2.log" 2>/dev/null
+  exit "$rc"
+fi
 if [ "$PHASE" != pick ]; then
   RESUME=()
   if [ "$STATE" != none ]; then
