@@ -63,8 +63,13 @@ def test_pipeline_mode_trains_picks_and_measures_on_between_calls(tmp_path):
     p = run_script(tmp_path, STATE="none", STEPS="1000", EVALS="2", TRAIN_S="50")
     assert "finished in an earlier call (rc=0)" in p.stdout and p.returncode == 0, p.stdout
     assert len([c for c in (tmp_path / "stub.log").read_text().splitlines() if "train_locomotion" in c]) == 1
-    # other knobs name another run, which starts anew once the first one has finished
+    # other knobs name another run, which starts anew once the first one has finished, and its
+    # training starts without the earlier run's snapshots (the pick chooses among its own)
+    (tmp_path / "run" / "snapshots" / "policy_0_stale.npz").write_text("stale\n")
     p = run_script(tmp_path, STATE="none", STEPS="2000", EVALS="2", TRAIN_S="50", PHASE="train")
     assert "another chain finished here" in p.stdout and "finished rc=0" in p.stdout, p.stdout
     train = [c for c in (tmp_path / "stub.log").read_text().splitlines() if "train_locomotion" in c]
     assert len(train) == 2 and "--ppo.num_timesteps 2000" in train[1]
+    work_out = tmp_path / "work" / "out"  # the new run starts from an empty folder
+    assert (work_out / "train.log").exists() and not (work_out / "best_policy.npz").exists()
+    assert sorted(os.listdir(tmp_path / "run" / "snapshots")) == ["policy_1.npz", "policy_2.npz"]

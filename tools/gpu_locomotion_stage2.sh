@@ -36,8 +36,9 @@ if [ -n "${PIPELINE:-}" ]; then
            Q_SECONDS Q_HOUSES Q_S CONDITIONS RUN PHASE; do
     [ -n "${!v+x}" ] && knobs+=("$v=${!v}")
   done
-  chain="env $(printf '%q ' "${knobs[@]}")PIPELINE= bash tools/gpu_locomotion_stage2.sh"
-  chain+=" $(printf '%q' "$WORK/out") > $(printf '%q' "$WORK/out/stage2.log") 2>&1"
+  o=$(printf '%q' "$WORK/out")  # emptied when the chain starts: no file of an earlier run in it
+  chain="rm -rf $o && mkdir -p $o && env $(printf '%q ' "${knobs[@]}")PIPELINE= bash"
+  chain+=" tools/gpu_locomotion_stage2.sh $o > $o/stage2.log 2>&1"
   bash tools/gpu_pipeline.sh "$WORK/pipeline" "${WAIT_S:-540}" "$chain" "$WORK/out"
   rc=$?
   cp -r "$WORK/out/." "$OUT/"
@@ -51,6 +52,7 @@ if [ "$PHASE" != pick ]; then
     [ -f "$STATE" ] || { echo "no train state at $STATE (STATE=none trains from scratch)"; exit 2; }
     RESUME=(--resume-from "$STATE")
   fi
+  rm -rf "$RUN/snapshots"  # the pick below chooses among this training's snapshots only
   TIME=""
   command -v /usr/bin/time >/dev/null && TIME="/usr/bin/time -v"
   # shellcheck disable=SC2086
