@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bench.common import device_info, print_table, time_fn, write_result
+from bench.common import device_info, peak_fp32, print_table, time_fn, write_result
 
 
 def _cfg(args, rest, batch: int):  # noqa: ANN001, ANN202
@@ -104,6 +104,31 @@ def part_fns(cfg, policy, policy_sha: str, ncfg) -> dict:  # noqa: ANN001
     return _PARTS[key]
 
 
+def model_flops(ncfg) -> dict[str, int]:  # noqa: ANN001
+    """Analytic forward FLOPs per episode (``vln_jax.model.flops``) of the two navigator parts the
+    benchmark times: ``model`` = one decision of the closed-loop agent (ResNet + depth CNN on one
+    frame, one LXRT step with its language key / value projections, which the closed-loop agent
+    recomputes every decision, pooler and action head), ``language`` = the episode's init (BERT
+    over the instruction)."""
+    from vln_jax.model import flops as F
+
+    one = F.navigator_flops(ncfg, 1)
+    return {"model": one["resnet"] + one["depth"] + one["fusion"], "language": one["language"]}
+
+
+def add_flop_rates(row: dict, flops: dict[str, int], info: dict, precision: str) -> dict:
+    """Achieved TFLOP/s of the timed model and language parts (B x FLOPs per episode / time) and,
+    in float32 (JAX_DEFAULT_MATMUL_PRECISION=highest, no TF32), their fraction of the device's fp32
+    datasheet peak (None off the known GPUs or in bfloat16)."""
+    peak = peak_fp32(info) if precision == "float32" else None
+    for part in ("model", "language"):
+        achieved = flops[part] * row["batch"] / row[f"{part}_s"]
+        row[f"{part}_gflop_per_episode"] = flops[part] / 1e9
+        row[f"{part}_tflop_per_s"] = achieved / 1e12
+        row[f"{part}_fp32_peak_frac"] = None if peak is None else achieved / peak
+    return row
+
+
 def run_batch(args, cfg, pool, policy, ncfg, params, batch: int, partial=None, policy_sha: str = "") -> dict:  # noqa: ANN001
     """One row; ``partial(row)`` is called with the whole-rollout numbers before the parts are
     compiled (a run cut by a time limit then still has them)."""
@@ -155,6 +180,7 @@ def run_batch(args, cfg, pool, policy, ncfg, params, batch: int, partial=None, p
     row["ctrl_steps_per_s"] = row["decisions_per_s"] * cfg.nav.steps_per_action
     mem = jax.devices()[0].memory_stats() or {}
     row["peak_gib"] = mem.get("peak_bytes_in_use", 0) / 2**30
+    add_flop_rates(row, model_flops(ncfg), device_info(), args.precision)
     row["status"] = "ok"
     return row
 
@@ -197,7 +223,7 @@ def main(argv: list[str] | None = None) -> dict:
           f"({args.precision}); house pool {pool_s:.1f} s")
     rows: list[dict] = []
     cols = ["batch", "res", "status", "episodes_per_s", "s_for_1000_episodes", "s_per_decision", "model_s",
-            "physics_s", "render_s", "language_s", "model_frac", "physics_frac", "render_frac", "overhead_frac",
+            "physics_s", "render_s", "language_s", "model_tflop_per_s", "model_fp32_peak_frac", "model_frac", "physics_frac", "render_frac", "overhead_frac",
             "whole_compile_s", "peak_gib"]
     payload: dict = {}
     def save(rows: list[dict]) -> dict:

@@ -24,7 +24,8 @@ def test_eval_benchmark_smoke_cpu(tmp_path):
         assert key in doc, key
     (row,) = doc["rows"]
     assert row["status"] == "ok", row
-    for k in ("whole_s", "model_s", "physics_s", "render_s", "language_s", "episodes_per_s"):
+    for k in ("whole_s", "model_s", "physics_s", "render_s", "language_s", "episodes_per_s",
+              "model_tflop_per_s", "language_tflop_per_s"):
         assert np.isfinite(row[k]) and row[k] > 0, k
     np.testing.assert_allclose(sum(row["split"].values()), 1.0, rtol=1e-9)
     assert row["budget_decisions"] == 3200 // 20
@@ -41,3 +42,32 @@ def test_eval_benchmark_smoke_cpu(tmp_path):
     assert p["status"] == "ok" and "whole_s" not in p and "overhead_frac" not in p, p
     np.testing.assert_allclose(p["s_per_decision"], p["model_s"] + p["physics_s"] + p["render_s"], rtol=1e-12)
     assert "sum of the parts" in p["s_per_decision_from"]
+
+
+def test_model_flops_and_rates():
+    """The FLOPs the benchmark divides by its times: the paper navigator's one decision is the
+    ResNet-18 at 224 x 224 (3.6 GFLOP), the depth CNN and one LXRT step with its language
+    keys / values; the language part is BERT over 80 tokens. Rates: B x FLOPs / time, against
+    the fp32 peak only in float32 on a known GPU."""
+    from bench import eval as bench_eval
+    from vln_jax.model import flops as F
+    from vln_jax.model import navigator
+
+    ncfg = navigator.preset("paper")
+    f = bench_eval.model_flops(ncfg)
+    one = F.navigator_flops(ncfg, 1)
+    assert f["model"] + f["language"] == one["forward"]
+    assert 3.5e9 < F.resnet_flops(ncfg.vision) < 3.8e9  # ResNet-18, 2 x 1.8 GMAC
+    lc = ncfg.language
+    assert f["language"] == F.bert_flops(lc.max_len, lc.hidden_size, lc.intermediate_size, lc.num_layers)
+    row = {"batch": 4, "model_s": 0.5, "language_s": 0.25}
+    h100 = {"device_kind": "NVIDIA H100 80GB HBM3"}
+    bench_eval.add_flop_rates(row, {"model": 10**12, "language": 10**11}, h100, "float32")
+    np.testing.assert_allclose(row["model_tflop_per_s"], 8.0)
+    np.testing.assert_allclose(row["language_tflop_per_s"], 1.6)
+    np.testing.assert_allclose(row["model_fp32_peak_frac"], 8e12 / 67e12)
+    assert row["model_gflop_per_episode"] == 1000.0
+    bench_eval.add_flop_rates(row, {"model": 10**12, "language": 10**11}, h100, "bfloat16")
+    assert row["model_fp32_peak_frac"] is None
+    bench_eval.add_flop_rates(row, {"model": 10**12, "language": 10**11}, {"device_kind": "cpu"}, "float32")
+    assert row["language_fp32_peak_frac"] is None
