@@ -36,9 +36,14 @@ bench: setup
 lint: setup
 	$(VPY) -m ruff check vln_jax experiments tests bench
 
-# brax PPO for the Go2 joystick policy (GPU; ~15 min on one H100 is the target)
+# brax PPO for the Go2 joystick policy (GPU): the shipped policy's run (session 41: 81.1M steps in
+# 590 s on one H100). Writes LOCO_OUT, not the shipped data/policies/go2_joystick: pick a snapshot
+# with `python -m bench.turn_probe LOCO_OUT/snapshots/*.npz`, then tools/ship_policy.py.
+LOCO_OUT  ?= data/policies/go2_joystick_run
+LOCO_ARGS ?=
 locomotion: setup
-	$(VPY) -m experiments.train_locomotion --out data/policies/go2_joystick
+	$(VPY) -m experiments.train_locomotion --out $(LOCO_OUT) --preset paper --ppo.num_timesteps 80000000 \
+	  --ppo.num_evals 10 --ppo.policy_symmetry sagittal --env.command.nav_weights 1,1,1 $(LOCO_ARGS)
 
 # teacher-forced navigator training, small preset, on VLN-Go2-Matterport episode folders:
 #   make navigator DATA=path/to/episodes [NAV_OUT=runs/navigator_small] [NAV_ARGS="--iterations 200"]
