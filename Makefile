@@ -37,8 +37,10 @@ lint: setup
 	$(VPY) -m ruff check vln_jax experiments tests bench
 
 # brax PPO for the Go2 joystick policy (GPU): the shipped policy's run (session 41: 81.1M steps in
-# 590 s on one H100). Writes LOCO_OUT, not the shipped data/policies/go2_joystick: pick a snapshot
-# with `python -m bench.turn_probe LOCO_OUT/snapshots/*.npz`, then tools/ship_policy.py.
+# 590 s on one H100). Writes LOCO_OUT, not the shipped data/policies/go2_joystick. The shipped one
+# was then picked and shipped with `python -m bench.turn_probe LOCO_OUT/snapshots/*.npz --seconds 6
+# --envs 64` (prints "best: SNAPSHOT") and `python tools/ship_policy.py LOCO_OUT STAGES.json
+# --weights SNAPSHOT` (STAGES.json: data/policies/go2_joystick/training_stages.json's layout).
 LOCO_OUT  ?= data/policies/go2_joystick_run
 LOCO_ARGS ?=
 locomotion: setup

@@ -2,8 +2,13 @@
 shipped policy was made; session 4, 2026-12-12).
 
     python tools/ship_policy.py FINAL_RUN_DIR STAGES_JSON [--dest data/policies/go2_joystick]
+        [--weights FINAL_RUN_DIR/snapshots/policy_<steps>.npz]
 
 FINAL_RUN_DIR is the ``--out`` of the last stage (policy.npz, train_state.npz, log.jsonl).
+``--weights`` ships one of its eval snapshots instead of the final policy.npz (the one
+``python -m bench.turn_probe FINAL_RUN_DIR/snapshots/*.npz --seconds 6 --envs 64`` picks; its
+``env_steps`` must then be the last stage's ``end_steps``); train_state.npz stays the run's
+final state.
 STAGES_JSON lists every stage: machine, commit, command, config overrides, start/end env steps,
 wall seconds, log path. The policy's meta ``config`` is reset to the paper preset (the env the
 policy is evaluated and used in: 4 house proxies, 16 houses), because a fine-tune stage may
@@ -31,9 +36,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("final_run")
     ap.add_argument("stages_json")
     ap.add_argument("--dest", default="data/policies/go2_joystick")
+    ap.add_argument("--weights", default=None, help="an eval snapshot to ship instead of FINAL_RUN/policy.npz")
     a = ap.parse_args(argv)
     stages = json.load(open(a.stages_json))
-    params, meta = P.load_policy(os.path.join(a.final_run, "policy.npz"), obs_size=E.OBS_SIZE)
+    params, meta = P.load_policy(a.weights or os.path.join(a.final_run, "policy.npz"), obs_size=E.OBS_SIZE)
     if meta.get("env_steps") != stages[-1]["end_steps"]:
         raise SystemExit(f"policy env_steps {meta.get('env_steps')} != last stage end_steps "
                          f"{stages[-1]['end_steps']}")

@@ -45,21 +45,36 @@ def test_eval_benchmark_smoke_cpu(tmp_path):
 
 
 def test_model_flops_and_rates():
-    """The FLOPs the benchmark divides by its times: the paper navigator's one decision is the
-    ResNet-18 at 224 x 224 (3.6 GFLOP), the depth CNN and one LXRT step with its language
-    keys / values; the language part is BERT over 80 tokens. Rates: B x FLOPs / time, against
-    the fp32 peak only in float32 on a known GPU."""
+    """The FLOPs the benchmark divides by its times equal the matmul + conv FLOPs of what it times,
+    counted from the jaxpr (``flops.jaxpr_flops``, scans times their length) of the closed-loop
+    navigator agent's ``act`` (one decision: ResNet + depth CNN, one LXRT step that projects the
+    language keys / values itself, head) and ``init`` (BERT), small preset; the paper preset's
+    ResNet-18 at 224 x 224 is 3.6 GFLOP. Rates: B x FLOPs / time, against the fp32 peak only in
+    float32 on a known GPU."""
+    import types
+
+    import jax
+    import jax.numpy as jnp
+
     from bench import eval as bench_eval
+    from vln_jax.eval import closed_loop as cl
     from vln_jax.model import flops as F
     from vln_jax.model import navigator
 
-    ncfg = navigator.preset("paper")
+    ncfg = navigator.preset("small")
+    vc, lc = ncfg.vision, ncfg.language
+    params = navigator.init(jax.random.key(0), ncfg)
+    agent = cl.navigator_agent(ncfg, False)
+    frame = types.SimpleNamespace(rgb=jnp.zeros((vc.image_height, vc.image_width, 3), jnp.uint8),
+                                  depth=jnp.ones((vc.depth_height, vc.depth_width), jnp.float32))
+    carry = (jnp.zeros(lc.hidden_size), jnp.zeros((lc.max_len, lc.hidden_size)), jnp.ones(lc.max_len, bool))
+    ep = types.SimpleNamespace(ids=jnp.zeros(lc.max_len, jnp.int32), lang_mask=jnp.ones(lc.max_len, bool))
     f = bench_eval.model_flops(ncfg)
-    one = F.navigator_flops(ncfg, 1)
-    assert f["model"] + f["language"] == one["forward"]
-    assert 3.5e9 < F.resnet_flops(ncfg.vision) < 3.8e9  # ResNet-18, 2 x 1.8 GMAC
-    lc = ncfg.language
-    assert f["language"] == F.bert_flops(lc.max_len, lc.hidden_size, lc.intermediate_size, lc.num_layers)
+    state = types.SimpleNamespace(frame=frame)
+    assert F.jaxpr_flops(lambda p, c: agent.act(p, c, state, jax.random.key(0))[1], params, carry) == f["model"]
+    assert F.jaxpr_flops(lambda p: agent.init(p, ep)[1], params) == f["language"]
+    assert 3.5e9 < F.resnet_flops(navigator.preset("paper").vision) < 3.8e9  # ResNet-18, 2 x 1.8 GMAC
+
     row = {"batch": 4, "model_s": 0.5, "language_s": 0.25}
     h100 = {"device_kind": "NVIDIA H100 80GB HBM3"}
     bench_eval.add_flop_rates(row, {"model": 10**12, "language": 10**11}, h100, "float32")

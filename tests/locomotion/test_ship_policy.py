@@ -57,3 +57,24 @@ def test_ship_policy_records_stages_and_resets_config(tmp_path):
     stages_json.write_text(json.dumps(stages))
     with pytest.raises(SystemExit, match="env_steps 300 != last stage end_steps 299"):
         ship_policy.main([str(run), str(stages_json), "--dest", str(tmp_path / "bad")])
+
+
+def test_ship_policy_ships_a_snapshot_with_weights(tmp_path):
+    """--weights: an eval snapshot (the turn probe's pick) is shipped instead of the final
+    policy.npz; its env_steps must match the last stage, the final train state is kept."""
+    run = tmp_path / "run"
+    final = L.random_policy(jax.random.PRNGKey(0), hidden=(8,))
+    snap = L.random_policy(jax.random.PRNGKey(1), hidden=(8,))
+    P.save_policy(str(run / "policy.npz"), final, {"env_steps": 300})
+    P.save_policy(str(run / "snapshots" / "policy_000000000200.npz"), snap, {"env_steps": 200})
+    (run / "train_state.npz").write_bytes(b"final state")
+    stages_json = tmp_path / "stages.json"
+    stages_json.write_text(json.dumps([_stage(tmp_path, 1, 0, 200, [1.0, 2.0])]))
+    dest = tmp_path / "shipped"
+    snapshot = str(run / "snapshots" / "policy_000000000200.npz")
+    assert ship_policy.main([str(run), str(stages_json), "--dest", str(dest), "--weights", snapshot]) == 0
+    got, meta = P.load_policy(str(dest / "policy.npz"), obs_size=E.OBS_SIZE)
+    np.testing.assert_array_equal(np.asarray(got.kernels[0]), np.asarray(snap.kernels[0]))
+    assert meta["env_steps"] == 200 and (dest / "train_state.npz").read_bytes() == b"final state"
+    with pytest.raises(SystemExit, match="env_steps 300 != last stage end_steps 200"):  # the final one
+        ship_policy.main([str(run), str(stages_json), "--dest", str(tmp_path / "bad")])

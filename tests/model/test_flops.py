@@ -63,3 +63,21 @@ def test_matches_xla_cost_analysis_small():
     # last stage), so it counts less: between 75% and 100% of the analytic count
     got = xla_flops(lambda q, x: resnet.apply(q, x, vc), p["resnet"], S((64, 64, 3), jnp.float32))
     assert 0.75 < got / flops.resnet_flops(vc) <= 1.0, got
+
+
+def test_jaxpr_flops_hand_counted():
+    """jaxpr_flops on hand-counted programs: a matmul, a batched matmul, a grouped strided conv
+    (padded taps counted), a scan (times its length) and a cond (its costliest branch)."""
+    jaxpr_flops = flops.jaxpr_flops
+    a, b = jnp.ones((3, 4)), jnp.ones((4, 5))
+    assert jaxpr_flops(lambda x, y: x @ y, a, b) == 2 * 3 * 5 * 4
+    assert jaxpr_flops(lambda x, y: jnp.einsum("bij,bjk->bik", x, y), jnp.ones((2, 3, 4)), jnp.ones((2, 4, 5))) == 2 * 2 * 3 * 5 * 4
+    img, ker = jnp.ones((1, 8, 8, 4)), jnp.ones((3, 3, 2, 6))  # HWIO, 2 groups of 2 input features
+    conv = lambda x, k: jax.lax.conv_general_dilated(  # noqa: E731
+        x, k, (2, 2), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=2)
+    assert jaxpr_flops(conv, img, ker) == 2 * (1 * 4 * 4 * 6) * 9 * 2
+    scanned = lambda x, y: jax.lax.scan(lambda c, _: (c @ y, None), x, None, length=7)[0]  # noqa: E731
+    assert jaxpr_flops(scanned, jnp.ones((4, 4)), jnp.ones((4, 4))) == 7 * 2 * 16 * 4
+    cond = lambda p, x: jax.lax.cond(p, lambda x: x @ x @ x, lambda x: x @ x, x)  # noqa: E731
+    assert jaxpr_flops(cond, True, jnp.ones((4, 4))) == 2 * (2 * 16 * 4)
+    assert jaxpr_flops(jax.jit(lambda x, y: x @ y), a, b) == 120  # inside a pjit

@@ -106,3 +106,43 @@ def navigator_flops(cfg, steps: int) -> dict[str, int]:
     out["forward"] = sum(out.values())
     out["train"] = 3 * out["forward"]
     return out
+
+
+def jaxpr_flops(fn, *args) -> int:  # noqa: ANN001
+    """Matmul + convolution FLOPs of ``fn(*args)`` counted from its jaxpr, an independent check of
+    the analytic counts above: ``dot_general`` 2 x (output size) x (contracted size),
+    ``conv_general_dilated`` 2 x (output size) x (kernel window) x (input features per group),
+    padded taps included as the analytic counts include them; ``scan`` bodies times their
+    length (XLA's own ``cost_analysis`` counts a loop body once), ``cond`` its costliest
+    branch; a ``while`` body counted once (its trip count is not static)."""
+    import jax
+    import numpy as np
+
+    def count(jaxpr) -> int:  # noqa: ANN001
+        total = 0
+        for eqn in jaxpr.eqns:
+            name = eqn.primitive.name
+            if name == "dot_general":
+                (lhs_contract, _), _ = eqn.params["dimension_numbers"]
+                lhs = eqn.invars[0].aval.shape
+                k = int(np.prod([lhs[d] for d in lhs_contract], dtype=np.int64))
+                total += 2 * int(np.prod(eqn.outvars[0].aval.shape, dtype=np.int64)) * k
+            elif name == "conv_general_dilated":
+                dn = eqn.params["dimension_numbers"]
+                rhs = eqn.invars[1].aval.shape  # kernel
+                window = int(np.prod([rhs[d] for d in dn.rhs_spec[2:]], dtype=np.int64))
+                cin_per_group = rhs[dn.rhs_spec[1]]
+                total += 2 * int(np.prod(eqn.outvars[0].aval.shape, dtype=np.int64)) * window * cin_per_group
+            elif name == "scan":
+                total += eqn.params["length"] * count(eqn.params["jaxpr"].jaxpr)
+            elif name == "cond":
+                total += max(count(b.jaxpr) for b in eqn.params["branches"])
+            else:
+                for v in eqn.params.values():  # pjit, custom_jvp / vjp, remat, while: their sub-jaxprs
+                    for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+                        inner = getattr(sub, "jaxpr", sub)
+                        if hasattr(inner, "eqns"):
+                            total += count(inner)
+        return total
+
+    return count(jax.make_jaxpr(fn)(*args).jaxpr)
