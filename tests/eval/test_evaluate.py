@@ -160,3 +160,26 @@ def test_start_distances_checked_before_any_rollout(data):
         E.check_start_distances(rebuilt, shifted(2, 0.25), geo)
     with pytest.raises(E.EvalError, match=rf"episode {eps[0].index} "):
         E.check_start_distances(rebuilt, shifted(0, float("inf")), geo)
+
+
+def test_policy_auto_picks_the_datasets_policy_by_sha(tmp_path, monkeypatch):
+    """--policy auto: the policy file whose sha256 the dataset recorded (among POLICY_GLOB), so a
+    dataset generated with an earlier policy is evaluated with it; an unknown sha falls back to
+    the shipped policy; 'standing' stays standing."""
+    from bench import locomotion as L
+    from vln_jax.eval import run
+    from vln_jax.locomotion import policy as P
+
+    for name, seed in (("a", 0), ("b", 1)):
+        P.save_policy(str(tmp_path / name / "policy.npz"), L.random_policy(jax.random.PRNGKey(seed), hidden=(8,)),
+                      {"action_scale": 0.5})
+    b = str(tmp_path / "b" / "policy.npz")
+    pattern = str(tmp_path / "*" / "policy.npz")
+    assert run.policy_for_sha(S.sha256_file(b), pattern) == b
+    assert run.policy_for_sha("0" * 64, pattern) is None and run.policy_for_sha("", pattern) is None
+    monkeypatch.setattr(run, "POLICY_GLOB", pattern)
+    _, name, sha, scale = run.load_policy("auto", S.sha256_file(b))
+    assert name == b and sha == S.sha256_file(b) and scale == 0.5
+    assert run.load_policy("auto", "standing")[1] == "standing"
+    monkeypatch.setattr(run, "DEFAULT_POLICY", b)
+    assert run.load_policy("auto", "f" * 64)[1] == b  # unknown: the shipped one

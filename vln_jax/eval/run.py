@@ -54,6 +54,9 @@ from vln_jax.world.scene_arrays import index as index_scene
 AGENTS = ("navigator", "random", "forward", "oracle")
 SPLITS = ("seen", "unseen", "long_horizon")
 DEFAULT_POLICY = "data/policies/go2_joystick/policy.npz"
+# the policies --policy auto chooses among by the dataset's policy_sha256 (the shipped one and the
+# earlier ones kept for the datasets they generated, e.g. data/policies/go2_joystick_35.7M)
+POLICY_GLOB = "data/policies/*/policy.npz"
 # where a run config records the houses of its training split (vln_jax.train.loop, native data)
 TRAIN_HOUSE_KEYS = (("train", "train_house_seeds"),)
 VAL_HOUSE_KEYS = (("train", "val_house_seeds"),)
@@ -214,15 +217,27 @@ def check_action_space(ncfg, long_horizon: bool, where: str) -> None:  # noqa: A
 # ---------------------------------------------------------------------------------------------
 
 
+def policy_for_sha(sha: str, pattern: str | None = None) -> str | None:
+    """The first policy file under ``pattern`` (:data:`POLICY_GLOB`) whose sha256 is ``sha``, else None."""
+    import glob
+
+    for path in sorted(glob.glob(pattern or POLICY_GLOB)):
+        if sha and S.sha256_file(path) == sha:
+            return path
+    return None
+
+
 def load_policy(spec: str, dataset_sha: str) -> tuple[Any, str, str, float | None]:
-    """(params, path-or-'standing', sha256, action_scale from the file's meta)."""
+    """(params, path-or-'standing', sha256, action_scale from the file's meta). ``auto``: the policy
+    the dataset was generated with when a file under :data:`POLICY_GLOB` has its sha256 (or
+    ``standing``), else the shipped :data:`DEFAULT_POLICY` (the run's notes then name the mismatch)."""
     from vln_jax.data.generate import standing_policy
     from vln_jax.locomotion.env import OBS_SIZE
     from vln_jax.locomotion.policy import PolicyFileError
     from vln_jax.locomotion.policy import load_policy as _load
 
     if spec == "auto":
-        spec = "standing" if dataset_sha == "standing" else DEFAULT_POLICY
+        spec = "standing" if dataset_sha == "standing" else (policy_for_sha(dataset_sha) or DEFAULT_POLICY)
     if spec == "standing":
         return standing_policy(), "standing", "standing", None
     if not os.path.isfile(spec):
