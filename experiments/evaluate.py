@@ -11,7 +11,8 @@ houses, generate it with another --seed than the training data: houses are seed 
 --checkpoint: a checkpoint folder or a training run folder (its checkpoints/best, else the
 latest); its vocab.txt is found in the run folder (or pass --vocab). --split long_horizon needs a
 long-horizon dataset and a 4-action checkpoint; seen / unseen need an R2R-style dataset and a
-3-action checkpoint. --policy auto: the dataset's locomotion policy (standing, or the shipped
+3-action checkpoint. --policy auto: the dataset's locomotion policy (standing, or the file under
+data/policies/*/policy.npz with the dataset's policy_sha256, else the shipped
 data/policies/go2_joystick/policy.npz). --mount: camera mount(s) to evaluate (default: the
 dataset's); results are broken down by mount (and by task length for long-horizon tasks).
 --bank: for a checkpoint trained with --memory short_long|combined, the long-term memory (MGDM):

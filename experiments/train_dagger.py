@@ -17,7 +17,8 @@ alternating / two-stage schedules' supervised steps) are the same episodes.
 --init: start from a teacher-forced checkpoint (``experiments.train_navigator``; its config and
 depth normalisation are used, its vocab must be the dataset's); without it the navigator
 starts from ``--preset`` with the depth normalisation of the pool.
---policy auto: the dataset's locomotion policy (standing, or the shipped
+--policy auto: the dataset's locomotion policy (standing, or the file under
+data/policies/*/policy.npz with the dataset's policy_sha256, else the shipped
 data/policies/go2_joystick/policy.npz).
 The DaggerConfig flags (``vln_jax.train.dagger``) are checked; a bad value exits with status 2
 and names the field. Writes DIR/config.json, log.jsonl (one record per phase), loss.png,
