@@ -24,6 +24,7 @@ that records none makes the overlap unknown (said in the report), never guessed.
 from __future__ import annotations
 
 import dataclasses
+import glob
 import hashlib
 import json
 import os
@@ -219,12 +220,9 @@ def check_action_space(ncfg, long_horizon: bool, where: str) -> None:  # noqa: A
 
 def policy_for_sha(sha: str, pattern: str | None = None) -> str | None:
     """The first policy file under ``pattern`` (:data:`POLICY_GLOB`) whose sha256 is ``sha``, else None."""
-    import glob
-
-    for path in sorted(glob.glob(pattern or POLICY_GLOB)):
-        if sha and S.sha256_file(path) == sha:
-            return path
-    return None
+    if not sha:
+        return None
+    return next((p for p in sorted(glob.glob(pattern or POLICY_GLOB)) if S.sha256_file(p) == sha), None)
 
 
 def load_policy(spec: str, dataset_sha: str) -> tuple[Any, str, str, float | None]:
