@@ -99,3 +99,33 @@ def test_pipeline_mode_runs_the_ablation_on_between_calls(tmp_path):
         assert "run/ablation.log" in t.getnames(), t.getnames()
     p = run_script(tmp_path, "baseline", **env)
     assert "finished in an earlier call (rc=0)" in p.stdout and "ablation pipeline rc=0" in p.stdout, p.stdout
+
+
+def test_rows_at_once_each_in_its_own_pipeline_and_folders(tmp_path):
+    """tools/gpu_ablation_rows.sh: every row runs as its own PIPELINE=1 ablation with its own RUN
+    / WORK (BASE/<row>/), the memory fraction split between them, and one tarball per row under
+    OUT/<row>/ holding only that row's steps; bad ROWS are refused before anything starts."""
+    script = os.path.join(ROOT, "tools", "gpu_ablation_rows.sh")
+    e = dict(os.environ, DRY="1", ADOPT="", TASKS="long_horizon", BASE=str(tmp_path / "rows"), POLL_S="1",
+             SITE=str(tmp_path / "no_site"), CACHE=str(tmp_path / "no_cache"),
+             PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
+    e.pop("MEM_FRACTION", None)
+    p = subprocess.run(["bash", script, str(tmp_path / "OUT"), "topological,dagger", "120"], cwd=tmp_path, env=e,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "2 rows at once (topological dagger), XLA_PYTHON_CLIENT_MEM_FRACTION=0.450 each" in p.stdout, p.stdout
+    assert sorted(os.listdir(tmp_path / "OUT")) == ["dagger", "topological"]
+    for row, want, not_want in [("topological", "long_horizon.topological.eval", "long_horizon.dagger.dagger"),
+                                ("dagger", "long_horizon.dagger.dagger", "long_horizon.topological.train")]:
+        assert os.listdir(tmp_path / "OUT" / row) == ["abl.tgz"]  # one file per row comes back
+        log = (tmp_path / "rows" / row / "lh" / "ablation.log").read_text()
+        assert want in log and not_want not in log, log
+        assert f"--out {tmp_path / 'rows' / row / 'work' / 'long_horizon_train'}" in log, log
+        assert manifest(str(tmp_path / "rows" / row / "work" / "long_horizon_eval"))["episodes"] == 1000
+        with tarfile.open(tmp_path / "OUT" / row / "abl.tgz") as t:
+            assert "lh/ablation.log" in t.getnames(), t.getnames()
+        assert "ablation pipeline rc=0" in (tmp_path / "rows" / row / "call.log").read_text()
+    for rows, msg in [("topological,memory", "row 'memory' is not one of"), ("dagger,dagger", "given twice")]:
+        bad = subprocess.run(["bash", script, str(tmp_path / "OUT2"), rows], env=e, capture_output=True, text=True)
+        assert bad.returncode == 2 and msg in bad.stdout, bad.stdout
+        assert not (tmp_path / "OUT2").exists()
