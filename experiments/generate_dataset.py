@@ -1,7 +1,7 @@
 """Generate an expert dataset (R2R-style or long-horizon) into native shards; resumable.
 
     python -m experiments.generate_dataset --episodes N --out DIR [--task r2r|long_horizon]
-        [--batch B] [--chunk Q] [--houses H] [--seed S] [--policy PATH] [--store-images]
+        [--batch B] [--chunk Q] [--houses H] [--seed S] [--policy auto|PATH|standing] [--store-images]
         [--export go2_matterport|vlnce ...] [--preset paper|small] [--vocab vocab.txt]
         [--max-shards K] [--no-progress] [--deterministic-gpu] [--devices N|all] [config overrides]
 
@@ -9,6 +9,9 @@ Config overrides are DatasetConfig fields, e.g. ``--task.min_distance 5``,
 ``--nav.camera.width 64``, ``scene.max_rooms=5``, ``--expert.spacing 0.4``.
 The same seed and config give the same dataset (manifest ``dataset_hash``); rerunning with the
 same --out resumes a killed run; an --out holding a different dataset is refused.
+``--policy auto`` (the default): the shipped policy for a new --out; resuming one, the policy file
+under ``data/policies/*/policy.npz`` whose sha256 that dataset recorded (so a set generated
+before the shipped policy changed resumes with its own gait), else the shipped one.
 Writes DIR/manifest.json, config.json, vocab.txt, shard_*.npz, stats.json, stats.png and the
 exports (DIR/go2_matterport/, DIR/vlnce/episodes.json.gz).
 ``--devices N|all``: one chunk per local device at a time (``vln_jax.data.multi_device``;
@@ -42,6 +45,23 @@ def build_config(args: argparse.Namespace, overrides: list[str]):  # noqa: ANN20
     return C.apply_overrides(base, overrides)
 
 
+def resolve_policy(spec: str, out: str) -> str:
+    """``auto``: the policy file whose sha256 the dataset already in ``out`` recorded (a resume),
+    when one under ``data/policies`` has it, else :data:`DEFAULT_POLICY`; other specs unchanged."""
+    if spec != "auto":
+        return spec
+    from vln_jax.data import shards as S
+    from vln_jax.eval.run import policy_for_sha
+
+    if not os.path.exists(S.manifest_path(out)):
+        return DEFAULT_POLICY
+    try:
+        sha = S.load_manifest(out).config.get("policy_sha256", "")
+    except (S.DatasetError, OSError, ValueError):
+        return DEFAULT_POLICY  # the resume check then names what is wrong with the folder
+    return "standing" if sha == "standing" else (policy_for_sha(sha) or DEFAULT_POLICY)
+
+
 def load_policy(path: str):  # noqa: ANN201
     """(PolicyParams, sha256, action_scale or None). ``standing``: all-zero weights (smoke runs)."""
     from vln_jax.data.generate import standing_policy
@@ -71,7 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--chunk", type=int, default=0, help="attempts per rollout call = per shard (0: 4 x batch)")
     ap.add_argument("--houses", type=int, default=64, help="house pool size")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--policy", default=DEFAULT_POLICY, help="locomotion policy .npz (or 'standing')")
+    ap.add_argument("--policy", default="auto",
+                    help="locomotion policy .npz, 'standing', or 'auto' (the shipped one; resuming --out: the "
+                         "one whose sha256 that dataset recorded)")
     ap.add_argument("--store-images", action="store_true", help="store frames (default: re-render on load)")
     ap.add_argument("--export", action="append", default=[], help="go2_matterport | vlnce (repeatable)")
     ap.add_argument("--preset", default="paper", help="world preset: paper (224x224) | small")
@@ -103,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--max-shards={args.max_shards}: must be an integer >= 1")
         if args.vocab and not os.path.isfile(args.vocab):
             raise ConfigError(f"--vocab {args.vocab}: file not found")
-        policy, sha, scale = load_policy(args.policy)
+        policy, sha, scale = load_policy(resolve_policy(args.policy, args.out))
         cfg = dataclasses.replace(cfg, policy_sha256=sha)
         if scale is not None:
             cfg = dataclasses.replace(cfg, nav=dataclasses.replace(cfg.nav, action_scale=float(scale)))

@@ -244,3 +244,27 @@ def test_runner_with_exports_and_rerun(full, tmp_path, capsys):
     assert runner.main(argv) == 0
     assert "nothing to do" in capsys.readouterr().out and _bytes(d) == before
     shutil.rmtree(d)
+
+
+def test_policy_auto_resumes_a_set_with_the_policy_it_recorded(tmp_path):
+    """``--policy auto``: a new --out gets the shipped policy; resuming the committed long-horizon
+    set (generated with the previous policy, kept under data/policies/) picks that policy by its
+    sha256, so the resume check passes instead of refusing the set as a different dataset."""
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    import tarfile
+
+    with tarfile.open(os.path.join(root, "data", "repro", "lh869", "train_869.tgz")) as t:
+        t.extractall(tmp_path, filter="data")
+    out = str(tmp_path / "train_869")
+    recorded = S.load_manifest(out).config["policy_sha256"]
+    cwd = os.getcwd()
+    os.chdir(root)  # the policy paths are relative to the repository root, as the runners use them
+    try:
+        assert runner.resolve_policy("auto", str(tmp_path / "new")) == runner.DEFAULT_POLICY
+        picked = runner.resolve_policy("auto", out)
+        assert picked != runner.DEFAULT_POLICY and S.sha256_file(picked) == recorded
+        assert runner.resolve_policy("standing", out) == "standing"
+        assert runner.main(["--episodes", "869", "--out", out, "--task", "long_horizon", "--seed", "0",
+                            "--houses", "64", "--batch", "1024", "--preset", "paper", "--no-progress"]) == 0
+    finally:
+        os.chdir(cwd)
