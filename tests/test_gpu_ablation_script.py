@@ -125,7 +125,8 @@ def test_rows_at_once_each_in_its_own_pipeline_and_folders(tmp_path):
         with tarfile.open(tmp_path / "OUT" / row / "abl.tgz") as t:
             assert "lh/ablation.log" in t.getnames(), t.getnames()
         assert "ablation pipeline rc=0" in (tmp_path / "rows" / row / "call.log").read_text()
-    for rows, msg in [("topological,memory", "row 'memory' is not one of"), ("dagger,dagger", "given twice")]:
+    for rows, msg in [("topological,memory", "row 'memory' is not one of"), ("dagger,dagger", "given twice"),
+                      ("baseline,dagger,short_long,topological", "give 1 to MAX_ROWS=3 rows")]:
         bad = subprocess.run(["bash", script, str(tmp_path / "OUT2"), rows], env=e, capture_output=True, text=True)
         assert bad.returncode == 2 and msg in bad.stdout, bad.stdout
         assert not (tmp_path / "OUT2").exists()

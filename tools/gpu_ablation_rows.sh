@@ -13,7 +13,10 @@
 # A later call with the same arguments watches the same pipelines (they go on between calls);
 # a merged table comes from `python -m experiments.ablation --out X --table-only --merge
 # <the unpacked lh folders>` on the development machine.
-# env: BASE, MEM_FRACTION [0.9 / the number of rows: XLA_PYTHON_CLIENT_MEM_FRACTION of each
+# Host memory: a long-horizon teacher-forced training holds its rendered frames, ~25 GiB of the
+# machine's 128 GiB (session 42: "76,909 fed observations, 25.16 GiB held"); with four at once the
+# kernel killed one (rc -9), so at most MAX_ROWS [3] rows start together.
+# env: BASE, MAX_ROWS, MEM_FRACTION [0.9 / the number of rows: XLA_PYTHON_CLIENT_MEM_FRACTION of each
 # row's processes, so no one process preallocates the card], and everything gpu_ablation.sh reads
 # (TASKS, EVAL_EPISODES, EVAL_BATCH, EXTRA, ADOPT, DRY, KILL_S) is passed through to every row.
 set -u
@@ -24,7 +27,10 @@ BASE=$(realpath -m "${BASE:-/tmp/abl/rows}") OUT=$(realpath -m "$OUT")
 cd "$(dirname "$0")/.." || exit 2  # gpu_ablation.sh reads data/repro/ and tools/ from the tree's root
 IFS=, read -ra rows <<< "$ROWS"
 n=${#rows[@]}
-[ "$n" -ge 1 ] && [ "$n" -le 8 ] || { echo "gpu_ablation_rows: ROWS=$ROWS: give 1 to 8 rows"; exit 2; }
+MAX_ROWS=${MAX_ROWS:-3}
+[[ $MAX_ROWS =~ ^[1-8]$ ]] || { echo "gpu_ablation_rows: MAX_ROWS=$MAX_ROWS: must be a whole number in [1, 8]"; exit 2; }
+[ "$n" -ge 1 ] && [ "$n" -le "$MAX_ROWS" ] || {
+  echo "gpu_ablation_rows: ROWS=$ROWS: give 1 to MAX_ROWS=$MAX_ROWS rows (each training holds ~25 GiB of host memory)"; exit 2; }
 declare -A seen=()
 for r in "${rows[@]}"; do
   case " baseline dagger short_long topological combined " in
