@@ -3,7 +3,7 @@
     python -m experiments.ablation --out DIR [--tasks r2r,long_horizon]
         [--rows baseline,dagger,short_long,topological,combined] [--train-episodes 869]
         [--eval-episodes 1000] [--preset small|paper] [--world paper|small] [--iterations 300]
-        [--batch-size 16] [--t-buckets 1] [--lr LR] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
+        [--batch-size 16] [--t-buckets 1] [--lr LR] [--class-weights W,W,W[,W]] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
         [--dagger-train-steps 8] [--dagger-buffer 256] [--dagger-ckpt-every 3]
         [--dagger-frame-dtype float32|bfloat16] [--gen-batch 1024] [--eval-batch 256] [--train-houses 64]
         [--eval-houses 16] [--bank-episodes 256] [--policy auto|standing|PATH]
@@ -117,6 +117,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--t-buckets", type=int, default=1,
                     help="teacher-forced training: length buckets (train_navigator --t-buckets)")
+    ap.add_argument("--class-weights", default=None,
+                    help="per-action loss weights of every teacher-forced and DAgger step, one per action "
+                         "(forward,left,right[,stop]), e.g. 1,1,1,10 for long-horizon (default: unweighted)")
     ap.add_argument("--lr", type=float, default=None, help="AdamW lr of every training step (default: the preset's, "
                     "vln_jax.train.config.PRESET_LR: small 3e-4, paper 1e-5; DAgger: its teacher-forced run's)")
     ap.add_argument("--dagger-schedule", default="dagger", choices=("dagger", "alternating", "two_stage"),
@@ -161,6 +164,18 @@ def parse(argv: list[str]) -> argparse.Namespace:
         raise SystemExit(f"error: --dagger-ckpt-every={args.dagger_ckpt_every}: must be an integer >= 0")
     if args.t_buckets > 64:
         raise SystemExit(f"error: --t-buckets={args.t_buckets}: must be an integer in [1, 64]")
+    if args.class_weights is not None:  # one weight per action of every task's navigator
+        from vln_jax.config import ConfigError
+        from vln_jax.train.config import parse_class_weights
+
+        counts = {4 if t == "long_horizon" else 3 for t in args.tasks}
+        if len(counts) > 1:
+            raise SystemExit(f"error: --class-weights={args.class_weights}: r2r navigators have 3 actions and "
+                             f"long-horizon ones 4: run the tasks separately (--tasks)")
+        try:
+            parse_class_weights(args.class_weights, "--class-weights", counts.pop())
+        except ConfigError as e:
+            raise SystemExit(f"error: {e}") from None
     args.work = args.work or os.path.join(args.out, "work")
     return args
 
@@ -169,6 +184,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
     """The steps of the run, in order (generation, then per row: teacher forcing, DAgger, evaluation)."""
     w = args.work
     lr = () if args.lr is None else ("--lr", repr(args.lr))
+    lr += () if args.class_weights is None else ("--class-weights", args.class_weights)
     mp = () if args.matmul_precision is None else ("--matmul-precision", args.matmul_precision)
     steps: list[Step] = []
     for task in args.tasks:

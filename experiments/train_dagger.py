@@ -2,7 +2,7 @@
 
     python -m experiments.train_dagger --data DIR --out DIR [--schedule dagger|alternating|two_stage]
         [--preset small|paper] [--init CHECKPOINT] [--episodes N] [--policy auto|standing|PATH]
-        [--lr LR] [--t-max N] [--render-batch 256] [--supervised-device-gib 8] [--no-progress]
+        [--lr LR] [--class-weights W,W,W[,W]] [--t-max N] [--render-batch 256] [--supervised-device-gib 8] [--no-progress]
         [--iterations 10] [--beta0 1.0] [--beta-decay 0.5] [--rollout-batch 8] [--decisions T]
         [--student greedy|sample] [--temperature 1.0] [--buffer-capacity 64]
         [--buffer-mode reservoir|ring] [--frame-dtype float32|bfloat16] [--train-steps 8]
@@ -67,6 +67,10 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     ap.add_argument("--lr", type=float, default=None,
                     help="AdamW lr (default: with --init, the lr its teacher-forced run used; else the "
                          "preset's, vln_jax.train.config.PRESET_LR)")
+    ap.add_argument("--class-weights", default=None,
+                    help="per-action loss weights, one per navigator action (forward,left,right[,stop]), "
+                         "e.g. 1,1,1,10 (default: with --init, the weights its teacher-forced run used; "
+                         "else unweighted)")
     ap.add_argument("--t-max", type=int, default=None, help="steps per stored expert episode (default: longest)")
     ap.add_argument("--render-batch", type=int, default=256, help="cameras per re-render call (stored data)")
     ap.add_argument("--supervised-device-gib", type=float, default=8.0,
@@ -97,6 +101,10 @@ def dagger_config(args: argparse.Namespace, names: list[str]):  # noqa: ANN201
     if not args.supervised_device_gib >= 0:
         raise ConfigError(f"--supervised-device-gib={args.supervised_device_gib!r}: must be >= 0 "
                           f"(0: never hold the stored data on the device)")
+    if args.class_weights is not None:  # the format first; the count is checked against the navigator
+        from vln_jax.train.config import parse_class_weights
+
+        parse_class_weights(args.class_weights, "--class-weights")
     if not os.path.isdir(args.data):
         raise ConfigError(f"--data {args.data}: no such dataset folder")
     return dcfg
@@ -114,7 +122,7 @@ def build(args: argparse.Namespace, dcfg, log=print):  # noqa: ANN001, ANN201
     from vln_jax.nav import env as nav
     from vln_jax.train import checkpoint, loop, shard_data
     from vln_jax.train import dagger as D
-    from vln_jax.train.config import OptimConfig, default_lr
+    from vln_jax.train.config import OptimConfig, default_lr, parse_class_weights
     from vln_jax.world import physics
 
     ds = shard_data.load_native(args.data)
@@ -137,7 +145,11 @@ def build(args: argparse.Namespace, dcfg, log=print):  # noqa: ANN001, ANN201
         ncfg = dataclasses.replace(navigator.preset(args.preset), num_actions=ds.num_actions)
         norm = shard_data.depth_normalisation(eps)
         ncfg = dataclasses.replace(ncfg, vision=ncfg.vision.replace(depth_mean=norm["mean"], depth_std=norm["std"]))
-    ocfg = OptimConfig(lr=lr)
+    if args.class_weights is not None:
+        weights = parse_class_weights(args.class_weights, "--class-weights", ncfg.num_actions)
+    else:
+        weights = loop.checkpoint_class_weights(args.init) if args.init else None
+    ocfg = OptimConfig(lr=lr, class_weights=weights)
     if tok.vocab_size > ncfg.language.vocab_size:
         raise ValueError(f"{ds.vocab_path}: {tok.vocab_size} ids > navigator language.vocab_size="
                          f"{ncfg.language.vocab_size}")

@@ -31,6 +31,28 @@ PRESET_LR: dict[str, float] = {"paper": 1e-5, "small": 3e-4}
 PRETRAINED_LANGUAGE_LR: float = 1e-5
 
 
+def check_class_weights(weights, name: str, num_actions: int | None = None, shown: str | None = None) -> None:  # noqa: ANN001
+    """ConfigError naming ``name`` (and ``shown``, the text given, else ``weights``) unless
+    ``weights`` is a tuple of 3 or 4 finite numbers >= 0 (of length ``num_actions`` when given)
+    with a positive sum."""
+    n = f"{num_actions}" if num_actions else "3 or 4"
+    ok = isinstance(weights, tuple) and len(weights) in ((num_actions,) if num_actions else (3, 4)) and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0 for v in weights)
+    if not ok or sum(weights) <= 0:
+        raise ConfigError(f"{name}={shown if shown is not None else repr(weights)}: must be {n} finite numbers >= 0, one per navigator action "
+                          f"(forward, left, right[, stop]), not all 0")
+
+
+def parse_class_weights(text: str, name: str, num_actions: int | None = None) -> tuple[float, ...]:
+    """``"1,1,1,10"`` -> ``(1.0, 1.0, 1.0, 10.0)``, checked by :func:`check_class_weights`."""
+    try:
+        weights = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"{name}={text!r}: must be comma-separated numbers, one per navigator action") from None
+    check_class_weights(weights, name, num_actions, shown=text)
+    return weights
+
+
 def default_lr(preset: str, language_init: str | None = None) -> float:
     """The lr a training runner uses for navigator ``preset`` when none is given
     (:data:`PRETRAINED_LANGUAGE_LR` when the language encoder starts from ``language_init``)."""
@@ -58,6 +80,10 @@ class OptimConfig:
     min_lr: float = 0.0  # floor of the cosine schedules (eta_min / end value)
     warmup_steps: int = 0  # "warmup_cosine": linear ramp 0 -> lr over this many steps
     total_steps: int | None = None  # "warmup_cosine": cosine reaches min_lr here (required)
+    # per-action weights of the training loss (masked_cross_entropy's weighted mean), one per
+    # navigator action, e.g. (1, 1, 1, 10) to weigh the rare long-horizon Stop; None: unweighted.
+    # Validation and the reported accuracies stay unweighted.
+    class_weights: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         _check_float(self, "lr", 0.0, 10.0, lo_open=True)
@@ -76,6 +102,8 @@ class OptimConfig:
         _check_int(self, "period", 1, 10**9)
         _check_float(self, "min_lr", 0.0, self.lr)
         _check_int(self, "warmup_steps", 0, 10**9)
+        if self.class_weights is not None:
+            check_class_weights(self.class_weights, "optim.class_weights")
         if self.total_steps is not None:
             _check_int(self, "total_steps", 1, 10**9)
         if self.schedule == "warmup_cosine":

@@ -136,10 +136,10 @@ from vln_jax.sim_jit import sim_jit
 from vln_jax.train import checkpoint, optim
 from vln_jax.train import data as data_mod
 from vln_jax.train.checkpoint import CheckpointError
-from vln_jax.train.config import OptimConfig
+from vln_jax.train.config import OptimConfig, check_class_weights
 from vln_jax.train.interrupt import StopOnSignal, TrainingStopped
 from vln_jax.train.loop import _batch_logits
-from vln_jax.train.losses import masked_cross_entropy
+from vln_jax.train.losses import class_weight_array, masked_cross_entropy
 from vln_jax.train.shard_data import ENV_TO_NAVIGATOR  # the one env id -> navigator index map
 from vln_jax.world import geodesic
 
@@ -590,7 +590,7 @@ def train_on_batch(params, opt_state: optim.OptState, b: Mapping[str, jax.Array]
 
     def loss_fn(p):  # noqa: ANN001, ANN202
         logits = _batch_logits(p, b, ncfg, key, deterministic=False)  # [B, T, A]
-        out = masked_cross_entropy(logits, b["actions"], b["valid"])
+        out = masked_cross_entropy(logits, b["actions"], b["valid"], class_weight_array(ocfg.class_weights))
         return out["loss"], out
 
     (_, out), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
@@ -920,6 +920,8 @@ def train(
     if dcfg.needs_supervised and supervised is None:
         raise ValueError(f"dagger.schedule={dcfg.schedule!r} takes supervised steps: pass the stored "
                          f"expert data as supervised=<EpisodeArrays> (shard_data.encode_native)")
+    if ocfg.class_weights is not None:  # one weight per navigator action
+        check_class_weights(ocfg.class_weights, "optim.class_weights", ncfg.num_actions)
     ckpt_dir = os.path.join(out_dir, "checkpoints")
     log_path = os.path.join(out_dir, LOG_FILE)
     ecfg = ecfg or expert.ExpertConfig()

@@ -83,9 +83,9 @@ from vln_jax.model.tokenizer import Tokenizer, train_vocab
 from vln_jax.precision import MATMUL_PRECISIONS, matmul_precision_scope  # noqa: F401 (re-exported)
 from vln_jax.train import checkpoint, optim, parallel
 from vln_jax.train import data as data_mod
-from vln_jax.train.config import OptimConfig
+from vln_jax.train.config import OptimConfig, check_class_weights
 from vln_jax.train.interrupt import StopOnSignal, TrainingStopped
-from vln_jax.train.losses import masked_cross_entropy
+from vln_jax.train.losses import class_weight_array, masked_cross_entropy
 from vln_jax.train.val_report import collapse_warning, summarise_confusion
 
 LOG_FILE = "log.jsonl"
@@ -107,7 +107,7 @@ def _batch_logits(params, b, cfg: NavigatorConfig, key, deterministic: bool):
 def train_step(params, opt_state, b, key, cfg: NavigatorConfig, ocfg: OptimConfig):
     def loss_fn(p):
         logits = _batch_logits(p, b, cfg, key, deterministic=False)
-        out = masked_cross_entropy(logits, b["actions"], b["valid"])
+        out = masked_cross_entropy(logits, b["actions"], b["valid"], class_weight_array(ocfg.class_weights))
         return out["loss"], out
 
     (_, out), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
@@ -392,6 +392,13 @@ def checkpoint_lr(path: str) -> float:
     return float(checkpoint.read_config(path).get("optim", {}).get("lr", OptimConfig().lr))
 
 
+def checkpoint_class_weights(path: str) -> tuple[float, ...] | None:
+    """The per-action loss weights the checkpoint folder ``path`` was trained with (its config's
+    ``optim.class_weights``; None: unweighted, or a config from before the field existed)."""
+    w = checkpoint.read_config(path).get("optim", {}).get("class_weights")
+    return None if w is None else tuple(float(v) for v in w)
+
+
 def run_vocab_path(path: str) -> str:
     """The run's ``vocab.txt`` of a checkpoint folder ``<run>/checkpoints/<name>``."""
     return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(path))), "vocab.txt")
@@ -518,6 +525,8 @@ def train(
     data_mod.check_t_buckets(t_buckets)  # named before any data loads
     steps_precision = matmul_precision_scope(matmul_precision)
     ocfg = OptimConfig() if optim_cfg is None else optim_cfg
+    if ocfg.class_weights is not None:  # one weight per navigator action
+        check_class_weights(ocfg.class_weights, "optim.class_weights", cfg.num_actions)
     if split not in SPLITS:
         raise ValueError(f"split={split!r}: accepted values are {list(SPLITS)}")
     if not isinstance(render_batch, int) or not 1 <= render_batch <= 1 << 16:

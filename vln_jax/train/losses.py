@@ -18,6 +18,11 @@ import jax
 import jax.numpy as jnp
 
 
+def class_weight_array(weights: tuple[float, ...] | None) -> jax.Array | None:
+    """``OptimConfig.class_weights`` as the ``[A]`` float32 array :func:`masked_cross_entropy` takes."""
+    return None if weights is None else jnp.asarray(weights, jnp.float32)
+
+
 def masked_cross_entropy(
     logits: jax.Array,  # [B, T, A] float, unnormalised action scores
     targets: jax.Array,  # [B, T] int, expert actions in [0, A) at valid steps
