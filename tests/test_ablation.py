@@ -277,13 +277,19 @@ def test_table_shows_teacher_forced_accuracy_and_flags_collapse(tmp_path):
     fake_report(a, "r2r", "topological", dict(r2r, success=0.3))
     write_confusion(os.path.join(a, "runs", "r2r.baseline.tf"), [[475, 0, 0], [260, 0, 0], [265, 0, 0]])
     write_confusion(os.path.join(a, "runs", "r2r.topological.tf"), [[40, 5, 5], [5, 20, 5], [5, 5, 10]], True)
+    with open(os.path.join(a, "runs", "r2r.topological.tf", "config.json"), "w") as f:
+        json.dump({"optim": {"lr": 3e-4, "class_weights": [1.0, 2.0, 1.5]}}, f)
     doc = T.write_table([a], str(tmp_path / "t"))
     rows = {r["row"]: r for r in doc["rows"]}
     assert rows["baseline"]["teacher_forced"]["collapsed"] and rows["dagger"]["teacher_forced"]["collapsed"]
-    assert rows["topological"]["teacher_forced"] == {"val_accuracy": 0.7, "majority_accuracy": 0.5,
-                                                     "collapsed": False, "dominant_prediction": "forward"}
+    topo = rows["topological"]["teacher_forced"]
+    assert topo.pop("recall") == pytest.approx({"forward": 0.8, "left": 20 / 30, "right": 0.5})
+    assert topo == {"val_accuracy": 0.7, "majority_accuracy": 0.5, "collapsed": False,
+                    "dominant_prediction": "forward"}
+    assert rows["topological"]["class_weights"] == [1.0, 2.0, 1.5] and rows["baseline"]["class_weights"] is None
     md = open(str(tmp_path / "t" / "table.md")).read()
-    assert "| 0.475 (collapsed) | 0.475 |" in md and "| 0.700 | 0.500 |" in md
+    assert "| 0.475 (collapsed) | 0.475 | F 1.00 / L 0.00 / R 0.00 |" in md, md
+    assert "| + topological memory [loss weights 1,2,1.5] |" in md and "| 0.700 | 0.500 | F 0.80 / L 0.67 / R 0.50 |" in md
     assert "collapsed onto one action** " in md and "of baseline, dagger collapsed" in md
 
 

@@ -10,8 +10,10 @@ the training and DAgger wall seconds, closed-loop episodes/s, peak device memory
 evaluation, the bytes of recurrent state + memory one episode carries); long-horizon tasks also
 get the breakdown by task length (2/3/4 subtasks) and camera mount. Every row also shows its
 teacher-forced run's validation accuracy beside the majority-class floor
-(``runs/<task>.<row>.tf/confusion.json``), and the table warns when that run collapsed onto one
-action, so a row that learned nothing cannot pass for a result.
+(``runs/<task>.<row>.tf/confusion.json``) and its recall per action (F / L / R / S: a long-horizon
+navigator that never predicts Stop ends no subtask), and the table warns when that run collapsed
+onto one action, so a row that learned nothing cannot pass for a result. A run trained with
+per-action loss weights (``optim.class_weights`` in its ``config.json``) has them in its label.
 """
 
 from __future__ import annotations
@@ -61,8 +63,26 @@ def teacher_forced_val(confusion_path: str) -> dict[str, Any] | None:
     s = read_summary(confusion_path)
     if s is None:
         return None
+    doc = _load(confusion_path)
+    conf = np.asarray(doc.get("confusion_true_by_pred", []), float)  # [A, A] true x predicted
+    per = np.diag(conf) / np.maximum(conf.sum(axis=1), 1) if conf.ndim == 2 else []
+    recall = dict(zip(doc.get("actions", []), per))
     return {"val_accuracy": s["accuracy"], "majority_accuracy": s["majority_accuracy"],
-            "collapsed": s["collapsed"], "dominant_prediction": s["dominant_prediction"]}
+            "collapsed": s["collapsed"], "dominant_prediction": s["dominant_prediction"],
+            "recall": {a: float(v) for a, v in recall.items()}}
+
+
+def class_weights(config_path: str) -> list[float] | None:
+    """The per-action loss weights of a training run (its ``config.json``'s ``optim.class_weights``;
+    None when unweighted or the file is not there)."""
+    if not os.path.exists(config_path):
+        return None
+    return _load(config_path).get("optim", {}).get("class_weights")
+
+
+def _recall_text(recall: dict[str, float]) -> str:
+    """``{"Move forward": 0.85, "Turn left": 0.0, ...}`` -> ``"F 0.85 / L 0.00 / ..."``."""
+    return " / ".join(f"{a.split()[-1][0].upper()} {v:.2f}" for a, v in recall.items()) or "-"
 
 
 def collect(folders: list[str]) -> dict[tuple[str, str], dict[str, Any]]:
@@ -98,6 +118,7 @@ def collect(folders: list[str]) -> dict[tuple[str, str], dict[str, Any]]:
                 "bank": res.get("bank"),
                 "teacher_forced": teacher_forced_val(
                     os.path.join(d, "runs", f"{task}.{tf_row}.tf", "confusion.json")),
+                "class_weights": class_weights(os.path.join(d, "runs", f"{task}.{tf_row}.tf", "config.json")),
                 "cost": {"train_samples_per_s": train_samples_per_s(
                             os.path.join(d, "runs", f"{task}.{tf_row}.tf", "log.jsonl")),
                          "train_s": secs["train"], "dagger_s": secs["dagger"],
@@ -132,7 +153,7 @@ def task_tables(entries: dict[tuple[str, str], dict[str, Any]], task: str) -> li
         lines += [f"**Warning: the rows were evaluated on {len(hashes)} different datasets** "
                   f"(dataset_hash {sorted(h[:12] for h in hashes)}); they are not comparable.", ""]
     header = ["variant", "episodes", *[c for c, _ in metrics], "SR - baseline (pts)",
-              "TF val acc", "majority floor", *[c for c, _ in COST]]
+              "TF val acc", "majority floor", "TF recall per action", *[c for c, _ in COST]]
     body, collapsed = [], []
     for e in rows:
         o = e["summary"]["overall"]
@@ -142,8 +163,12 @@ def task_tables(entries: dict[tuple[str, str], dict[str, Any]], task: str) -> li
         if tf.get("collapsed"):
             collapsed.append(e["row"])
             acc = f"{acc:.3f} (collapsed)"
-        body.append([ROW_LABEL[e["row"]], e["episodes"], *[o.get(k) for _, k in metrics], d_sr,
-                     acc, tf.get("majority_accuracy"), *[e["cost"][k] for _, k in COST]])
+        label = ROW_LABEL[e["row"]]
+        if e.get("class_weights"):
+            label += f" [loss weights {','.join(f'{w:g}' for w in e['class_weights'])}]"
+        body.append([label, e["episodes"], *[o.get(k) for _, k in metrics], d_sr,
+                     acc, tf.get("majority_accuracy"), _recall_text(tf.get("recall", {})),
+                     *[e["cost"][k] for _, k in COST]])
     lines += markdown_table(header, body, _fmt)
     elsewhere = [f"{e['row']} ({e['cost']['train_where']})" for e in rows if e["cost"].get("train_where")]
     if elsewhere:
