@@ -113,3 +113,19 @@ def test_ablation_passes_the_weights_to_its_training_steps_only(tmp_path):
                       (["--tasks", "r2r", "--class-weights", "1,1,1,10"], "must be 3 finite numbers")]:
         with pytest.raises(SystemExit, match=msg):
             A.parse(["--out", str(tmp_path), *argv])
+
+
+def test_a_checkpoint_resumes_only_with_its_weights():
+    """The weights are part of the run settings a resume must share (``train.class_weights``); a
+    checkpoint from before they were recorded counts as unweighted."""
+    from vln_jax.train.checkpoint import CheckpointError
+
+    run = {"data_dir": "/d", "batch_size": 16, "seed": 0, "t_buckets": 1, "matmul_precision": None,
+           "language_init": None, "class_weights": [1.0, 1.0, 1.0, 10.0]}
+    loop.check_resume(run, dict(run), "ckpt")
+    with pytest.raises(CheckpointError, match=r"class_weights: checkpoint \[1.0, 1.0, 1.0, 10.0\], now None"):
+        loop.check_resume(run, {**run, "class_weights": None}, "ckpt")
+    old = {k: v for k, v in run.items() if k != "class_weights"}
+    loop.check_resume(old, {**run, "class_weights": None}, "ckpt")
+    with pytest.raises(CheckpointError, match="class_weights: checkpoint None"):
+        loop.check_resume(old, run, "ckpt")

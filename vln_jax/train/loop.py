@@ -320,9 +320,10 @@ def check_checkpoint(saved: dict[str, Any], cfg: NavigatorConfig, vocab: dict[st
 # run settings a resumed run must share with the checkpoint's run (``iterations`` may grow)
 RESUME_KEYS: tuple[str, ...] = ("data_dir", "batch_size", "seed", "split", "val_fraction",
                                 "n_train", "n_val", "t_buckets", "t_max", "matmul_precision",
-                                "language_init")
+                                "language_init", "class_weights")
 # the value a key had in checkpoints written before it was recorded
-RESUME_DEFAULTS: dict[str, Any] = {"t_buckets": 1, "matmul_precision": None, "language_init": None}
+RESUME_DEFAULTS: dict[str, Any] = {"t_buckets": 1, "matmul_precision": None, "language_init": None,
+                                   "class_weights": None}
 # pretrained language encoders ``train(language_init=...)`` can start from
 LANGUAGE_INITS: tuple[str, ...] = ("minilm",)
 
@@ -644,6 +645,8 @@ def train(
                   "batch_size": batch_size, "val_every": val_every, "ckpt_every": ckpt_every,
                   "seed": seed, "t_max": arrays.t_max, "split": split,
                   "t_buckets": t_buckets, "matmul_precision": matmul_precision,
+                  # the loss weights (also in optim): a resume must train the same objective
+                  "class_weights": None if ocfg.class_weights is None else list(ocfg.class_weights),
                   # what the steps ran at (the flag, else the process default; informational)
                   "matmul_precision_effective": matmul_precision or jax.config.jax_default_matmul_precision,
                   "bucket_edges": edges if groups is not None else [arrays.t_max],
