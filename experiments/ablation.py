@@ -183,8 +183,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
 def plan(args: argparse.Namespace) -> list[Step]:
     """The steps of the run, in order (generation, then per row: teacher forcing, DAgger, evaluation)."""
     w = args.work
-    lr = () if args.lr is None else ("--lr", repr(args.lr))
-    lr += () if args.class_weights is None else ("--class-weights", args.class_weights)
+    opt = () if args.lr is None else ("--lr", repr(args.lr))  # the training steps' optimiser / loss flags
+    opt += () if args.class_weights is None else ("--class-weights", args.class_weights)
     mp = () if args.matmul_precision is None else ("--matmul-precision", args.matmul_precision)
     steps: list[Step] = []
     for task in args.tasks:
@@ -208,7 +208,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
                 steps.append(Step(f"{task}.{r}.train", (
                     "experiments.train_navigator", "--data", train_d, "--out", tf, "--preset", args.preset,
                     "--iterations", str(args.iterations), "--batch-size", str(args.batch_size),
-                    "--t-buckets", str(args.t_buckets), "--memory", spec.memory, *lr, *mp, "--no-progress"),
+                    "--t-buckets", str(args.t_buckets), "--memory", spec.memory, *opt, *mp, "--no-progress"),
                     keep=tf))
             final = tf
             if spec.dagger:
@@ -221,7 +221,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
                     "--buffer-capacity", str(args.dagger_buffer), "--batch-size", str(args.batch_size),
                     "--ckpt-every", str(args.dagger_ckpt_every),
                     *(["--frame-dtype", args.dagger_frame_dtype] if args.dagger_frame_dtype != "float32" else []),
-                    *lr, *mp, "--no-progress"), clear=final, keep=final))
+                    *opt, *mp, "--no-progress"), clear=final, keep=final))
             ev = ["experiments.evaluate", "--checkpoint", final, "--data", eval_d, "--split", EVAL_SPLIT[task],
                   "--episodes", str(args.eval_episodes), "--batch", str(args.eval_batch), "--policy", args.policy,
                   "--out", os.path.join(args.out, "eval", f"{task}.{r}"), "--videos", "1", "--maps", "2",
@@ -368,6 +368,11 @@ def adoption_mismatches(step: Step, run: str) -> list[str]:
     have_lr = cfg.get("optim", {}).get("lr")
     if have_lr is None or abs(have_lr - lr) > 1e-12 * max(1.0, lr):
         out.append(f"optim.lr: {have_lr!r}, the step wants {lr!r}")
+    want_w = _flag(step, "--class-weights")
+    want_w = None if want_w is None else [float(v) for v in want_w.split(",")]
+    have_w = cfg.get("optim", {}).get("class_weights")
+    if (None if have_w is None else [float(v) for v in have_w]) != want_w:
+        out.append(f"optim.class_weights: {have_w!r}, the step wants {want_w!r}")
     return out
 
 

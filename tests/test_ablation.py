@@ -189,6 +189,10 @@ def test_adopt_a_run_trained_elsewhere(tmp_path):
     assert not os.path.exists(os.path.join(out, "steps", "r2r.short_long.train.json"))
     fake_cpu_run(str(tmp_path / "short"), sl, iterations=100)
     assert any(m.startswith("train.iterations: 100") for m in A.adoption_mismatches(sl, str(tmp_path / "short")))
+    # the loss weights must match too: an unweighted run cannot stand in for a weighted step
+    weighted = steps_of([*argv, "--class-weights", "1,1,2"])["r2r.baseline.train"]
+    assert A.adoption_mismatches(weighted, str(tmp_path / "cpu_base")) == [
+        "optim.class_weights: None, the step wants [1.0, 1.0, 2.0]"]
     os.remove(os.path.join(tmp_path / "short", "checkpoints", "best", "params.safetensors"))
     assert "params.safetensors: missing" in A.adoption_mismatches(sl, str(tmp_path / "short"))[0]
     # the table names the machine the training ran on

@@ -110,6 +110,9 @@ def test_rows_at_once_each_in_its_own_pipeline_and_folders(tmp_path):
              SITE=str(tmp_path / "no_site"), CACHE=str(tmp_path / "no_cache"),
              PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
     e.pop("MEM_FRACTION", None)
+    (tmp_path / "resume" / "topological" / "lh" / "steps").mkdir(parents=True)  # an earlier call's tarball
+    (tmp_path / "resume" / "topological" / "lh" / "steps" / "earlier.json").write_text("{}")
+    e["RESUME"] = str(tmp_path / "resume")  # per row: RESUME/<row>; dagger has none
     p = subprocess.run(["bash", script, str(tmp_path / "OUT"), "topological,dagger", "120"], cwd=tmp_path, env=e,
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stdout + p.stderr
@@ -125,6 +128,7 @@ def test_rows_at_once_each_in_its_own_pipeline_and_folders(tmp_path):
         with tarfile.open(tmp_path / "OUT" / row / "abl.tgz") as t:
             assert "lh/ablation.log" in t.getnames(), t.getnames()
         assert "ablation pipeline rc=0" in (tmp_path / "rows" / row / "call.log").read_text()
+        assert (tmp_path / "rows" / row / "lh" / "steps" / "earlier.json").exists() == (row == "topological")
     for rows, msg in [("topological,memory", "row 'memory' is not one of"), ("dagger,dagger", "given twice"),
                       ("baseline,dagger,short_long,topological", "give 1 to MAX_ROWS=3 rows")]:
         bad = subprocess.run(["bash", script, str(tmp_path / "OUT2"), rows], env=e, capture_output=True, text=True)

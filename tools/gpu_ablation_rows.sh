@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Several of issue 7's rows at once on one GPU machine (after `source tools/gpu_env.sh`):
 #   bash tools/gpu_ablation_rows.sh OUT ROWS [TIMEOUT_S]
-# e.g. TASKS=long_horizon bash tools/gpu_ablation_rows.sh $OUT topological,short_long,dagger,combined 520
+# e.g. TASKS=long_horizon bash tools/gpu_ablation_rows.sh $OUT topological,short_long,combined 520
 # Each row of ROWS (comma-separated) runs as its own `tools/gpu_ablation.sh PIPELINE=1` pipeline,
 # all at the same time on the one card: the small-preset navigator trains at batch 16 and DAgger
 # rolls out 64 episodes, far from filling an H100 alone, so rows that would take one call each
@@ -18,12 +18,15 @@
 # kernel killed one (rc -9), so at most MAX_ROWS [3] rows start together.
 # env: BASE, MAX_ROWS, MEM_FRACTION [0.9 / the number of rows: XLA_PYTHON_CLIENT_MEM_FRACTION of each
 # row's processes, so no one process preallocates the card], and everything gpu_ablation.sh reads
-# (TASKS, EVAL_EPISODES, EVAL_BATCH, EXTRA, ADOPT, DRY, KILL_S) is passed through to every row.
+# (TASKS, EVAL_EPISODES, EVAL_BATCH, EXTRA, ADOPT, DRY, KILL_S) is passed through to every row,
+# except RESUME=DIR: row <row> gets RESUME=DIR/<row> (unpack OUT/<row>/abl.tgz of an earlier
+# call into DIR/<row>/), and a row without that folder resumes nothing.
 set -u
 OUT=${1:?usage: gpu_ablation_rows.sh OUT ROWS [TIMEOUT_S]}
 ROWS=${2:?usage: gpu_ablation_rows.sh OUT ROWS [TIMEOUT_S]}
 TIMEOUT_S=${3:-540}
 BASE=$(realpath -m "${BASE:-/tmp/abl/rows}") OUT=$(realpath -m "$OUT")
+[ -n "${RESUME:-}" ] && RESUME=$(realpath -m "$RESUME")
 cd "$(dirname "$0")/.." || exit 2  # gpu_ablation.sh reads data/repro/ and tools/ from the tree's root
 IFS=, read -ra rows <<< "$ROWS"
 n=${#rows[@]}
@@ -47,7 +50,9 @@ echo "gpu_ablation_rows: $n rows at once (${rows[*]}), XLA_PYTHON_CLIENT_MEM_FRA
 pids=()
 for r in "${rows[@]}"; do
   mkdir -p "$OUT/$r" "$BASE/$r"
-  RUN=$BASE/$r/lh WORK=$BASE/$r/work PIPELINE=1 XLA_PYTHON_CLIENT_MEM_FRACTION=$FRACTION \
+  resume=""
+  [ -n "${RESUME:-}" ] && [ -d "$RESUME/$r" ] && resume=$(realpath "$RESUME/$r")
+  RESUME=$resume RUN=$BASE/$r/lh WORK=$BASE/$r/work PIPELINE=1 XLA_PYTHON_CLIENT_MEM_FRACTION=$FRACTION \
     bash tools/gpu_ablation.sh "$OUT/$r" "$r" "$TIMEOUT_S" > "$BASE/$r/call.log" 2>&1 &
   pids+=($!)
 done

@@ -19,10 +19,15 @@ from vln_jax.train.config import OptimConfig, parse_class_weights
 
 
 @pytest.mark.parametrize("weights", [(1.0, 1.0, -1.0), (0.0, 0.0, 0.0), (1.0, 1.0), (1.0,) * 5,
-                                     (1.0, float("nan"), 1.0), [1.0, 1.0, 1.0], (1.0, True, 1.0)])
+                                     (1.0, float("nan"), 1.0), [1.0, -1.0, 1.0], (1.0, True, 1.0), "1,1,1"])
 def test_bad_weights_name_the_field(weights):
     with pytest.raises(ConfigError, match=r"optim\.class_weights=.*must be 3 or 4 finite numbers >= 0"):
         OptimConfig(class_weights=weights)
+
+
+def test_a_list_from_a_json_config_becomes_a_tuple():
+    cfg = OptimConfig(class_weights=[1, 1, 1, 10])
+    assert cfg.class_weights == (1, 1, 1, 10) and hash(cfg) == hash(OptimConfig(class_weights=(1, 1, 1, 10)))
 
 
 def test_parse_checks_format_and_count():
@@ -129,3 +134,15 @@ def test_a_checkpoint_resumes_only_with_its_weights():
     loop.check_resume(old, {**run, "class_weights": None}, "ckpt")
     with pytest.raises(CheckpointError, match="class_weights: checkpoint None"):
         loop.check_resume(old, run, "ckpt")
+
+
+def test_dagger_checkpoints_from_before_the_weights_resume_as_unweighted():
+    """A DAgger checkpoint whose config has no ``optim.class_weights`` (written before session 42)
+    resumes an unweighted run and refuses a weighted one."""
+    from vln_jax.train.checkpoint import CheckpointError
+
+    old = {"optim": {"lr": 3e-4}, "dagger": {"iterations": 10}}
+    D.check_resume_config(old, {"optim": {"lr": 3e-4, "class_weights": None}, "dagger": {"iterations": 10}}, "ck")
+    with pytest.raises(CheckpointError, match="class_weights"):
+        D.check_resume_config(old, {"optim": {"lr": 3e-4, "class_weights": (1.0, 1.0, 1.0, 10.0)},
+                                    "dagger": {"iterations": 10}}, "ck")

@@ -102,6 +102,8 @@ class OptimConfig:
         _check_int(self, "period", 1, 10**9)
         _check_float(self, "min_lr", 0.0, self.lr)
         _check_int(self, "warmup_steps", 0, 10**9)
+        if isinstance(self.class_weights, list):  # as read back from a JSON config
+            object.__setattr__(self, "class_weights", tuple(self.class_weights))
         if self.class_weights is not None:
             check_class_weights(self.class_weights, "optim.class_weights")
         if self.total_steps is not None:

@@ -772,6 +772,8 @@ def _resumable_part(cfg: Mapping[str, Any]) -> dict[str, Any]:
         d.get("dagger", {}).pop(f, None)
     if "dagger" in d:  # the value in checkpoints written before the field existed
         d["dagger"].setdefault("matmul_precision", None)
+    if "optim" in d:  # the same (session 42: unweighted before the field existed)
+        d["optim"].setdefault("class_weights", None)
     return d
 
 
