@@ -3,7 +3,7 @@
     python -m experiments.ablation --out DIR [--tasks r2r,long_horizon]
         [--rows baseline,dagger,short_long,topological,combined] [--train-episodes 869]
         [--eval-episodes 1000] [--preset small|paper] [--world paper|small] [--iterations 300]
-        [--batch-size 16] [--t-buckets 1] [--lr LR] [--class-weights W,W,W[,W]] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
+        [--batch-size 16] [--t-buckets 1] [--lr LR] [--class-weights W,W,W[,W]] [--prev-action] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
         [--dagger-train-steps 8] [--dagger-buffer 256] [--dagger-ckpt-every 3]
         [--dagger-frame-dtype float32|bfloat16] [--gen-batch 1024] [--eval-batch 256] [--train-houses 64]
         [--eval-houses 16] [--bank-episodes 256] [--policy auto|standing|PATH]
@@ -120,6 +120,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--class-weights", default=None,
                     help="per-action loss weights of every teacher-forced and DAgger step, one per action "
                          "(forward,left,right[,stop]), e.g. 1,1,1,10 for long-horizon (default: unweighted)")
+    ap.add_argument("--prev-action", action="store_true",
+                    help="every row's navigator is fed its previous action (train_navigator --prev-action; "
+                         "DAgger and evaluation take it from the checkpoint)")
     ap.add_argument("--lr", type=float, default=None, help="AdamW lr of every training step (default: the preset's, "
                     "vln_jax.train.config.PRESET_LR: small 3e-4, paper 1e-5; DAgger: its teacher-forced run's)")
     ap.add_argument("--dagger-schedule", default="dagger", choices=("dagger", "alternating", "two_stage"),
@@ -208,7 +211,8 @@ def plan(args: argparse.Namespace) -> list[Step]:
                 steps.append(Step(f"{task}.{r}.train", (
                     "experiments.train_navigator", "--data", train_d, "--out", tf, "--preset", args.preset,
                     "--iterations", str(args.iterations), "--batch-size", str(args.batch_size),
-                    "--t-buckets", str(args.t_buckets), "--memory", spec.memory, *opt, *mp, "--no-progress"),
+                    "--t-buckets", str(args.t_buckets), "--memory", spec.memory, *opt, *mp,
+                    *(("--prev-action",) if args.prev_action else ()), "--no-progress"),
                     keep=tf))
             final = tf
             if spec.dagger:
@@ -360,6 +364,7 @@ def adoption_mismatches(step: Step, run: str) -> list[str]:
               ("train.t_buckets", tr.get("t_buckets", 1), int(_flag(step, "--t-buckets"))),
               ("train.matmul_precision", tr.get("matmul_precision"), _flag(step, "--matmul-precision")),
               ("navigator.memory", nav.get("memory"), _flag(step, "--memory")),
+              ("navigator.prev_action", bool(nav.get("prev_action", False)), "--prev-action" in step.argv),
               (f"navigator sizes (--preset {preset})",
                [nav.get("language", {}).get(k) for k in ("hidden_size", "num_layers")]
                + [nav.get("lxrt_layers"), nav.get("vision", {}).get("image_height")],

@@ -193,6 +193,11 @@ def test_adopt_a_run_trained_elsewhere(tmp_path):
     weighted = steps_of([*argv, "--class-weights", "1,1,2"])["r2r.baseline.train"]
     assert A.adoption_mismatches(weighted, str(tmp_path / "cpu_base")) == [
         "optim.class_weights: None, the step wants [1.0, 1.0, 2.0]"]
+    # and the previous-action input (a run without the field counts as without it)
+    fed = steps_of([*argv, "--prev-action"])["r2r.baseline.train"]
+    assert fed.argv[-2:] == ("--prev-action", "--no-progress") and "--prev-action" not in base.argv
+    assert A.adoption_mismatches(fed, str(tmp_path / "cpu_base")) == [
+        "navigator.prev_action: False, the step wants True"]
     os.remove(os.path.join(tmp_path / "short", "checkpoints", "best", "params.safetensors"))
     assert "params.safetensors: missing" in A.adoption_mismatches(sl, str(tmp_path / "short"))[0]
     # the table names the machine the training ran on
@@ -282,7 +287,7 @@ def test_table_shows_teacher_forced_accuracy_and_flags_collapse(tmp_path):
     write_confusion(os.path.join(a, "runs", "r2r.baseline.tf"), [[475, 0, 0], [260, 0, 0], [265, 0, 0]])
     write_confusion(os.path.join(a, "runs", "r2r.topological.tf"), [[40, 5, 5], [5, 20, 5], [5, 5, 10]], True)
     with open(os.path.join(a, "runs", "r2r.topological.tf", "config.json"), "w") as f:
-        json.dump({"optim": {"lr": 3e-4, "class_weights": [1.0, 2.0, 1.5]}}, f)
+        json.dump({"optim": {"lr": 3e-4, "class_weights": [1.0, 2.0, 1.5]}, "navigator": {"prev_action": True}}, f)
     doc = T.write_table([a], str(tmp_path / "t"))
     rows = {r["row"]: r for r in doc["rows"]}
     assert rows["baseline"]["teacher_forced"]["collapsed"] and rows["dagger"]["teacher_forced"]["collapsed"]
@@ -293,7 +298,8 @@ def test_table_shows_teacher_forced_accuracy_and_flags_collapse(tmp_path):
     assert rows["topological"]["class_weights"] == [1.0, 2.0, 1.5] and rows["baseline"]["class_weights"] is None
     md = open(str(tmp_path / "t" / "table.md")).read()
     assert "| 0.475 (collapsed) | 0.475 | F 1.00 / L 0.00 / R 0.00 |" in md, md
-    assert "| + topological memory [loss weights 1,2,1.5] |" in md and "| 0.700 | 0.500 | F 0.80 / L 0.67 / R 0.50 |" in md
+    assert rows["topological"]["prev_action"] and not rows["baseline"]["prev_action"]
+    assert "| + topological memory [loss weights 1,2,1.5] [previous action fed] |" in md and "| 0.700 | 0.500 | F 0.80 / L 0.67 / R 0.50 |" in md
     assert "collapsed onto one action** " in md and "of baseline, dagger collapsed" in md
 
 

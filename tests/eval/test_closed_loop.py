@@ -122,6 +122,31 @@ def test_navigator_stepwise_equals_teacher_forced_apply(setup):
                                rtol=1e-4, atol=1e-6)
 
 
+def test_prev_action_navigator_is_fed_its_own_previous_choice(setup):
+    """A ``prev_action`` navigator in the closed loop: the standing robot sees its start frame at
+    every decision, so only the recurrent state and the previous action (its own argmax, "none"
+    first) change its decisions; teacher forcing on that frame with ``previous_actions`` of the
+    recorded actions reproduces every decision's probabilities."""
+    env, eps, ncfg = setup
+    cfg = dataclasses.replace(ncfg, prev_action=True)
+    params = navigator.init(jax.random.key(2), cfg)
+    # a large embedding, so the previous action moves the decision visibly
+    params["prev_action"] = 3.0 * params["prev_action"] / jnp.std(params["prev_action"])
+    s0, _, recs = cl.make_rollout(env, cl.navigator_agent(cfg, long_horizon=False))(params, eps, jax.random.key(0))
+    i = 0
+    scene = jax.tree.map(lambda x: x[i], eps.scene)
+    cp, cq = camera.camera_pose(s0.data.qpos[i, :3], s0.data.qpos[i, 3:7], CAM.mount)
+    rgb, depth = cl.navigator_frame_inputs(render.render(scene, cp, cq, CAM), cfg)  # [1, ...]
+    to_nav = {e: k for k, e in enumerate(cl.NAVIGATOR_TO_ENV)}
+    chosen = np.array([to_nav[int(a)] for a in np.asarray(recs.action[i])])  # navigator indices
+    prev = navigator.previous_actions(jnp.asarray(chosen), cfg.num_actions)
+    out = jax.jit(lambda p: navigator.apply(p, eps.ids[i], eps.lang_mask[i], jnp.repeat(rgb, T, 0),
+                                            jnp.repeat(depth, T, 0), cfg, prev_actions=prev))(params)
+    got = np.asarray(recs.probs[i])[:, list(cl.NAVIGATOR_TO_ENV[:3])]
+    np.testing.assert_allclose(got, np.asarray(jax.nn.softmax(out.logits)), rtol=1e-4, atol=1e-6)
+    np.testing.assert_array_equal(chosen, np.argmax(got, -1))
+
+
 def test_action_space_mismatch_is_an_error(setup):
     _, _, ncfg = setup
     with pytest.raises(ValueError, match="num_actions=3"):

@@ -467,6 +467,27 @@ def test_buffer_file_round_trip_bfloat16(tmp_path):
         assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
 
 
+def test_prev_action_student_is_fed_the_executed_action_and_training_replays_it(setup):
+    """A ``prev_action`` navigator in the mixture rollout (beta 0.5: some decisions the expert's,
+    some the student's) is fed the *executed* previous action; the buffer's teacher-forced pass
+    (``buffer_eval``: ``executed`` shifted, not the labels) reproduces the student's greedy
+    choices at every step, and replaying the labels instead does not."""
+    env, eps, ncfg = setup
+    cfg = dataclasses.replace(ncfg, prev_action=True)
+    params = navigator.init(jax.random.key(4), cfg)
+    params["prev_action"] = 3.0 * params["prev_action"] / jnp.std(params["prev_action"])
+    r = D.make_mixture_rollout(env, cfg, decisions=T)(params, eps, 0.5, jax.random.key(0))
+    rows = D.rollout_rows(r, 0)
+    buf = D.buffer_add(D.buffer_init(rows, 2), rows, jax.random.key(0), "ring")
+    executed, labels = np.asarray(rows["executed"]), np.asarray(rows["actions"])
+    # the previous actions differ where an executed action before the last step was not the label
+    assert np.any(executed[:, :-1] != labels[:, :-1]), "the student drove somewhere before the last step"
+    logits = D.buffer_eval(params, buf, cfg, 2)["logits"]  # [2, T, 3]
+    np.testing.assert_array_equal(np.asarray(jnp.argmax(logits, -1)), np.asarray(rows["student"]))
+    as_labels = buf._replace(data={**buf.data, "executed": buf.data["actions"]})
+    assert np.abs(np.asarray(D.buffer_eval(params, as_labels, cfg, 2)["logits"]) - np.asarray(logits)).max() > 1e-4
+
+
 def test_student_forward_at_the_asked_precision_physics_at_the_default(setup):
     """``matmul_precision="tensorfloat32"``: the student's convs / matmuls in the mixture rollout
     (language once, then per step the visual token and the LXRT step; the scan body appears once

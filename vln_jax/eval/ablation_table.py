@@ -80,6 +80,14 @@ def class_weights(config_path: str) -> list[float] | None:
     return _load(config_path).get("optim", {}).get("class_weights")
 
 
+def prev_action(config_path: str) -> bool:
+    """Whether a training run's navigator is fed its previous action (``navigator.prev_action``
+    in its ``config.json``; False when absent or the file is not there)."""
+    if not os.path.exists(config_path):
+        return False
+    return bool(_load(config_path).get("navigator", {}).get("prev_action", False))
+
+
 def _recall_text(recall: dict[str, float]) -> str:
     """``{"Move forward": 0.85, "Turn left": 0.0, ...}`` -> ``"F 0.85 / L 0.00 / ..."``."""
     return " / ".join(f"{a.split()[-1][0].upper()} {v:.2f}" for a, v in recall.items()) or "-"
@@ -119,6 +127,7 @@ def collect(folders: list[str]) -> dict[tuple[str, str], dict[str, Any]]:
                 "teacher_forced": teacher_forced_val(
                     os.path.join(d, "runs", f"{task}.{tf_row}.tf", "confusion.json")),
                 "class_weights": class_weights(os.path.join(d, "runs", f"{task}.{tf_row}.tf", "config.json")),
+                "prev_action": prev_action(os.path.join(d, "runs", f"{task}.{tf_row}.tf", "config.json")),
                 "cost": {"train_samples_per_s": train_samples_per_s(
                             os.path.join(d, "runs", f"{task}.{tf_row}.tf", "log.jsonl")),
                          "train_s": secs["train"], "dagger_s": secs["dagger"],
@@ -166,6 +175,8 @@ def task_tables(entries: dict[tuple[str, str], dict[str, Any]], task: str) -> li
         label = ROW_LABEL[e["row"]]
         if e.get("class_weights"):
             label += f" [loss weights {','.join(f'{w:g}' for w in e['class_weights'])}]"
+        if e.get("prev_action"):
+            label += " [previous action fed]"
         body.append([label, e["episodes"], *[o.get(k) for _, k in metrics], d_sr,
                      acc, tf.get("majority_accuracy"), _recall_text(tf.get("recall", {})),
                      *[e["cost"][k] for _, k in COST]])

@@ -85,6 +85,14 @@ def _legal(long_horizon: bool) -> jax.Array:
     return jnp.array([long_horizon, True, True, True])
 
 
+def own_choice(probs: jax.Array, to_env: jax.Array, long_horizon: bool) -> jax.Array:
+    """[] int32 navigator index of the action :func:`make_rollout` will take from ``probs`` [4]
+    (env order; its argmax over the legal actions): what a ``prev_action`` navigator is fed as
+    its previous action at the next decision. ``to_env`` [A]: navigator index -> env id."""
+    a_env = jnp.argmax(jnp.where(_legal(long_horizon), probs, -1.0))
+    return jnp.argmax(to_env == a_env).astype(jnp.int32)
+
+
 def _no_attention(agent_shape: tuple[tuple[int, ...], tuple[int, ...]]) -> tuple[jax.Array, jax.Array]:
     return jnp.zeros(agent_shape[0], jnp.float32), jnp.zeros(agent_shape[1], jnp.float32)
 
@@ -175,20 +183,24 @@ def navigator_agent(ncfg: NavigatorConfig, long_horizon: bool) -> Agent:
     n_layers = ncfg.lxrt_layers
     heads = lc.num_heads
 
+    none = jnp.int32(ncfg.num_actions)  # "no previous action" before the first decision
+
     def init(params, ep):  # noqa: ANN001, ANN202
         p = navigator.compute_params(params, ncfg)
         lang = navigator.encode_language(p, ep.ids, ep.lang_mask, ncfg)  # [L, H]
-        return lang[0], lang, ep.lang_mask
+        return lang[0], lang, ep.lang_mask, none
 
     def act(params, carry, state, key):  # noqa: ANN001, ANN202
-        h, lang, mask = carry
+        h, lang, mask, prev = carry  # prev [] int32: this agent's previous choice (navigator index)
         p = navigator.compute_params(params, ncfg)
         rgb, depth = navigator_frame_inputs(state.frame, ncfg)
         vis = navigator.visual_tokens(p, rgb, depth, ncfg)[0]  # [H]
-        h, logits, (w_lang, w_vis) = navigator.step(p, h, vis, lang, mask)
+        h, logits, (w_lang, w_vis) = navigator.step(p, h, vis, lang, mask,
+                                                    prev_action=prev if ncfg.prev_action else None)
         probs_a = jax.nn.softmax(logits.astype(jnp.float32))  # [A]
         probs = jnp.zeros(NUM_ENV_ACTIONS, jnp.float32).at[to_env].set(probs_a)  # [4] env order
-        return (h, lang, mask), probs, (w_lang.astype(jnp.float32), w_vis.astype(jnp.float32))
+        return ((h, lang, mask, own_choice(probs, to_env, long_horizon)), probs,
+                (w_lang.astype(jnp.float32), w_vis.astype(jnp.float32)))
 
     return Agent("navigator", init, act, ((n_layers, heads, lc.max_len), (n_layers, heads, 2)))
 
@@ -302,20 +314,24 @@ def memory_navigator_agent(ncfg: NavigatorConfig, long_horizon: bool, bank=None)
     n_layers, heads = ncfg.lxrt_layers, lc.num_heads
     n_vis = 2 + (ncfg.memory_cfg.short_size if ncfg.uses_short else 0)
 
+    none = jnp.int32(ncfg.num_actions)  # "no previous action" before the first decision
+
     def init(params, ep):  # noqa: ANN001, ANN202
         p = navigator.compute_params(params, ncfg)
         lang = navigator.encode_language(p, ep.ids, ep.lang_mask, ncfg)  # [L, H]
-        return navigator.init_carry(lang, ncfg), lang, ep.lang_mask
+        return navigator.init_carry(lang, ncfg), lang, ep.lang_mask, none
 
     def act(params, carry, state, key):  # noqa: ANN001, ANN202
-        c, lang, mask = carry
+        c, lang, mask, prev = carry  # prev [] int32: this agent's previous choice (navigator index)
         p = navigator.compute_params(params, ncfg)
         rgb, depth = navigator_frame_inputs(state.frame, ncfg)
         vis = navigator.visual_tokens(p, rgb, depth, ncfg)[0]  # [H]
-        c, logits, (w_lang, w_vis) = navigator.memory_step(p, c, vis, lang, mask, ncfg, bank)
+        c, logits, (w_lang, w_vis) = navigator.memory_step(p, c, vis, lang, mask, ncfg, bank,
+                                                           prev_action=prev if ncfg.prev_action else None)
         probs_a = jax.nn.softmax(logits.astype(jnp.float32))  # [A]
         probs = jnp.zeros(NUM_ENV_ACTIONS, jnp.float32).at[to_env].set(probs_a)  # [4] env order
-        return (c, lang, mask), probs, (w_lang.astype(jnp.float32), w_vis.astype(jnp.float32))
+        return ((c, lang, mask, own_choice(probs, to_env, long_horizon)), probs,
+                (w_lang.astype(jnp.float32), w_vis.astype(jnp.float32)))
 
     return Agent(f"navigator_{ncfg.memory}", init, act,
                  ((n_layers, heads, lc.max_len), (n_layers, heads, n_vis)))

@@ -37,6 +37,17 @@ memory tokens) -> pooler / head -> bank blend -> push (fused visual token, softm
 logits) into the short-term memory. :func:`apply` scans exactly this, so a closed-loop agent
 stepping :func:`memory_step` reproduces the teacher-forced logits.
 
+Previous action (``NavigatorConfig.prev_action``, default off; issue 7): a learned embedding
+``params["prev_action"] [A + 1, H]`` of the action executed before this step (row A: none, at
+the first step) is added to the recurrent state before the step, so the state knows what the
+agent just did. In long-horizon mode a Stop leaves the robot (and so the next frame) where it
+was, and without this the step after a Stop sees the same input as the Stop itself: the
+session-42 CPU pilot's Stop-weighted navigator followed each subtask-ending Stop with another
+at once (37 of 37 later subtasks ended without moving). Teacher forcing feeds the expert's
+previous action (:func:`previous_actions` of the labels), DAgger the executed one, the closed
+loop its own previous choice. Applies to every memory variant (the state is conditioned before
+the graph read).
+
 Bad input: :func:`apply` checks the shapes and dtypes of its inputs (static under jit) and
 raises a ``ValueError`` naming the argument, what it got and the expected shape / dtype.
 """
@@ -87,6 +98,8 @@ class NavigatorConfig:
     # only lengthens the compile). Not part of a checkpoint's identity: a run trained with one
     # value resumes / evaluates with any other (``loop.check_checkpoint``).
     scan_unroll: int = 0
+    # condition the recurrent state on the previous action (see the module docstring)
+    prev_action: bool = False
 
     def __post_init__(self) -> None:
         _check_int(self, "lxrt_layers", 1, 24)
@@ -95,6 +108,8 @@ class NavigatorConfig:
         _check_float(self, "visual_dropout", 0.0, 0.9)
         _check_choice(self, "compute_dtype", COMPUTE_DTYPES)
         _check_choice(self, "memory", MEMORY_KINDS)
+        if not isinstance(self.prev_action, bool):
+            raise ConfigError(f"navigator.prev_action={self.prev_action!r}: must be true or false")
         if not isinstance(self.memory_cfg, MemoryConfig):
             raise ConfigError(f"navigator.memory_cfg={self.memory_cfg!r}: must be a MemoryConfig")
 
@@ -191,7 +206,25 @@ def init(key: jax.Array, cfg: NavigatorConfig) -> Params:
     }
     if cfg.uses_topo:  # extra params from a folded key: the shared ones equal the plain model's
         params["topo"] = topo_memory.init(jax.random.fold_in(key, 7), h, lc.num_heads)
+    if cfg.prev_action:  # [A + 1, H]: row A is "no previous action" (the first step)
+        params["prev_action"] = 0.02 * jax.random.normal(jax.random.fold_in(key, 8), (cfg.num_actions + 1, h))
     return params
+
+
+def previous_actions(actions: jax.Array, num_actions: int) -> jax.Array:
+    """actions [..., T] int (the actions executed at each step) -> [..., T] int32: the action
+    before each step, ``num_actions`` (none) at t = 0."""
+    a = jnp.asarray(actions, jnp.int32)
+    first = jnp.full((*a.shape[:-1], 1), num_actions, jnp.int32)
+    return jnp.concatenate([first, a[..., :-1]], axis=-1)
+
+
+def condition_state(params: Params, state: jax.Array, prev_action: jax.Array | None) -> jax.Array:
+    """state [H] + the embedding of prev_action [] int32 (in [0, A]; A = none); the state
+    unchanged for ``prev_action=None`` (a model without ``prev_action``)."""
+    if prev_action is None:
+        return state
+    return state + params["prev_action"][prev_action].astype(state.dtype)
 
 
 def encode_language(params: Params, ids: jax.Array, mask: jax.Array, cfg: NavigatorConfig) -> jax.Array:
@@ -210,11 +243,13 @@ def visual_tokens(params: Params, rgb: jax.Array, depth: jax.Array, cfg: Navigat
 
 
 def step(params: Params, state: jax.Array, visual: jax.Array, lang: jax.Array, lang_mask: jax.Array,
-         lang_kv: tuple[jax.Array, jax.Array] | None = None
+         lang_kv: tuple[jax.Array, jax.Array] | None = None, prev_action: jax.Array | None = None
          ) -> tuple[jax.Array, jax.Array, tuple[jax.Array, jax.Array]]:
     """One recurrent step: state [H], visual [H] -> (new state [H], logits [A], weights).
     ``lang_kv``: :func:`lxrt.language_kv` of ``lang``, projected once per episode (None: this
-    step projects the language keys / values itself; same result)."""
+    step projects the language keys / values itself; same result). ``prev_action`` [] int32:
+    the action before this step (only for a ``prev_action`` model; :func:`condition_state`)."""
+    state = condition_state(params, state, prev_action)
     x = jnp.stack([state, visual])  # [2, H]
     x, (w_cross, w_self) = lxrt.apply(params["lxrt"], x, lang, lang_mask, kv=lang_kv)
     new_state = x[0]
@@ -225,8 +260,12 @@ def step(params: Params, state: jax.Array, visual: jax.Array, lang: jax.Array, l
 
 def apply(params: Params, ids: jax.Array, mask: jax.Array, rgb: jax.Array, depth: jax.Array,
           cfg: NavigatorConfig, *, deterministic: bool = True, key: jax.Array | None = None,
-          return_attention: bool = False, bank: memory.Bank | None = None) -> Outputs:
+          return_attention: bool = False, bank: memory.Bank | None = None,
+          prev_actions: jax.Array | None = None) -> Outputs:
     """Teacher-forced episode: ids/mask [L]; rgb [T, h, w, 3]; depth [T, h, w, 1] -> logits [T, A].
+
+    ``prev_actions`` [T] int32: the action before each step (:func:`previous_actions` of the
+    executed actions); required by a ``prev_action`` model, refused by any other.
 
     ``bank``: the long-term memory (only with ``memory`` short_long / combined); the memory
     variants scan :func:`memory_step` (see the module docstring).
@@ -235,16 +274,30 @@ def apply(params: Params, ids: jax.Array, mask: jax.Array, rgb: jax.Array, depth
     <= t, so masking them in the loss is enough. Inputs are checked (:func:`check_inputs`);
     the matrices run in ``cfg.compute_dtype`` (:func:`compute_params`)."""
     check_inputs(ids, mask, rgb, depth, cfg)
+    _check_prev_actions(prev_actions, jnp.shape(rgb)[0], cfg)
     _check_bank(bank, cfg)
     params = compute_params(params, cfg)
     lang = encode_language(params, ids, mask, cfg)  # [L, H]
     vis = visual_tokens(params, rgb, depth, cfg, deterministic=deterministic, key=key)  # [T, H]
     if cfg.memory != "none":
-        return recur(params, lang, mask, vis, cfg, bank=bank, return_attention=return_attention)
-    out = scan_steps(params, lang, mask, vis, unroll=resolved_scan_unroll(cfg))
+        return recur(params, lang, mask, vis, cfg, bank=bank, return_attention=return_attention,
+                     prev_actions=prev_actions)
+    out = scan_steps(params, lang, mask, vis, unroll=resolved_scan_unroll(cfg), prev_actions=prev_actions)
     if not return_attention:
         out = out._replace(lang_attention=None, visual_attention=None)
     return out
+
+
+def _check_prev_actions(prev_actions: typing.Any, t: int, cfg: NavigatorConfig) -> None:
+    if cfg.prev_action and prev_actions is None:
+        raise ValueError("navigator.apply: this navigator has prev_action=True and needs prev_actions "
+                         f"[{t}] int32 (navigator.previous_actions of the executed actions)")
+    if not cfg.prev_action and prev_actions is not None:
+        raise ValueError("navigator.apply: prev_actions given, but this navigator has prev_action=False")
+    if prev_actions is not None and (_shape(prev_actions) != (t,)
+                                     or not jnp.issubdtype(jnp.result_type(prev_actions), jnp.integer)):
+        raise ValueError(f"navigator.apply: prev_actions has shape {_shape(prev_actions)} dtype "
+                         f"{jnp.result_type(prev_actions)}; expected [{t}] int32 in [0, {cfg.num_actions}]")
 
 
 def resolved_scan_unroll(cfg: NavigatorConfig, backend: str | None = None) -> int:
@@ -256,19 +309,21 @@ def resolved_scan_unroll(cfg: NavigatorConfig, backend: str | None = None) -> in
 
 
 def scan_steps(params: Params, lang: jax.Array, lang_mask: jax.Array, vis: jax.Array, *,
-               unroll: int = 1) -> Outputs:
+               unroll: int = 1, prev_actions: jax.Array | None = None) -> Outputs:
     """The recurrence without memory: lang [L, H] (:func:`encode_language`), lang_mask [L],
     vis [T, H] (:func:`visual_tokens`) -> :class:`Outputs` with the attention weights.
     ``params``: the compute params (:func:`compute_params`). The language keys / values are
     projected once, then :func:`step` is scanned over T from the [CLS] token, ``unroll`` steps
-    per loop iteration (``NavigatorConfig.scan_unroll``)."""
+    per loop iteration (``NavigatorConfig.scan_unroll``). ``prev_actions`` [T] int32 or None
+    (as in :func:`apply`)."""
     lang_kv = lxrt.language_kv(params["lxrt"], lang)  # ([N, L, nh, dh], [N, L, nh, dh])
 
-    def body(state, v):
-        new_state, logits, w = step(params, state, v, lang, lang_mask, lang_kv)
+    def body(state, xs):
+        v, prev = xs
+        new_state, logits, w = step(params, state, v, lang, lang_mask, lang_kv, prev)
         return new_state, (logits, new_state, w)
 
-    _, (logits, states, (w_lang, w_vis)) = jax.lax.scan(body, lang[0], vis, unroll=unroll)
+    _, (logits, states, (w_lang, w_vis)) = jax.lax.scan(body, lang[0], (vis, prev_actions), unroll=unroll)
     return Outputs(logits, states, w_lang, w_vis)
 
 
@@ -305,17 +360,23 @@ def _check_bank(bank: memory.Bank | None, cfg: NavigatorConfig) -> None:
 
 def memory_step(params: Params, carry: Carry, visual: jax.Array, lang: jax.Array,
                 lang_mask: jax.Array, cfg: NavigatorConfig, bank: memory.Bank | None = None,
-                lang_kv: tuple[jax.Array, jax.Array] | None = None
+                lang_kv: tuple[jax.Array, jax.Array] | None = None, prev_action: jax.Array | None = None
                 ) -> tuple[Carry, jax.Array, tuple[jax.Array, jax.Array]]:
     """One step of any variant: visual [H] -> (carry, logits [A], (lang weights [N, nh, L],
     self weights [N, nh, 2 (+ short_size)])). ``params`` are the compute params
-    (:func:`compute_params`). ``memory="none"`` is exactly :func:`step`; ``lang_kv`` as there."""
+    (:func:`compute_params`). ``memory="none"`` is exactly :func:`step`; ``lang_kv`` and
+    ``prev_action`` as there (``prev_action`` is required by, and only taken by, a
+    ``prev_action`` model)."""
     _check_bank(bank, cfg)
+    if cfg.prev_action != (prev_action is not None):
+        raise ValueError(f"navigator.memory_step: navigator.prev_action={cfg.prev_action} but prev_action "
+                         f"{'missing' if prev_action is None else 'given'}")
     if cfg.memory == "none":
-        state, logits, w = step(params, carry.state, visual, lang, lang_mask, lang_kv)
+        state, logits, w = step(params, carry.state, visual, lang, lang_mask, lang_kv, prev_action)
         return Carry(state, None, None), logits, w
     mc = cfg.memory_cfg
     state, short, topo = carry
+    state = condition_state(params, state, prev_action)
     if topo is not None:
         topo = topo_memory.update(topo, visual, mc.topo_threshold)
         state, _ = topo_memory.read(params["topo"], topo, state)
@@ -338,18 +399,21 @@ def memory_step(params: Params, carry: Carry, visual: jax.Array, lang: jax.Array
 
 
 def recur(params: Params, lang: jax.Array, mask: jax.Array, vis: jax.Array, cfg: NavigatorConfig,
-          *, bank: memory.Bank | None = None, return_attention: bool = False) -> Outputs:
+          *, bank: memory.Bank | None = None, return_attention: bool = False,
+          prev_actions: jax.Array | None = None) -> Outputs:
     """The recurrence of :func:`apply` on precomputed tokens (compute params): lang [L, H],
-    mask [L], vis [T, H] -> :class:`Outputs`, a ``lax.scan`` of :func:`memory_step` (any
-    variant; the memory variants of :func:`apply` are exactly this)."""
+    mask [L], vis [T, H] (, prev_actions [T] int32 for a ``prev_action`` model) ->
+    :class:`Outputs`, a ``lax.scan`` of :func:`memory_step` (any variant; the memory variants
+    of :func:`apply` are exactly this)."""
     _check_bank(bank, cfg)
     lang_kv = lxrt.language_kv(params["lxrt"], lang)  # ([N, L, nh, dh], [N, L, nh, dh])
 
-    def body(carry, v):
-        carry, logits, w = memory_step(params, carry, v, lang, mask, cfg, bank, lang_kv)
+    def body(carry, xs):
+        v, prev = xs
+        carry, logits, w = memory_step(params, carry, v, lang, mask, cfg, bank, lang_kv, prev)
         return carry, (logits, carry.state, w)
 
-    _, (logits, states, (w_lang, w_vis)) = jax.lax.scan(body, init_carry(lang, cfg), vis,
+    _, (logits, states, (w_lang, w_vis)) = jax.lax.scan(body, init_carry(lang, cfg), (vis, prev_actions),
                                                         unroll=resolved_scan_unroll(cfg))
     if not return_attention:
         w_lang = w_vis = None

@@ -30,7 +30,10 @@ navigator indices) and ``valid [B, T]`` (the episode had not ended before decisi
 navigator is recurrent, training teacher-forced on the student's own trajectory reproduces the
 recurrent state it had in the rollout (``navigator.apply`` scans the same ``memory_step``).
 Also recorded: the executed / student actions, whether the expert's was executed, and the
-trunk pose and subtask at each labelled observation (so labels can be re-checked).
+trunk pose and subtask at each labelled observation (so labels can be re-checked). A
+``prev_action`` navigator (``NavigatorConfig.prev_action``) is fed the *executed* previous action
+in the rollout, and its train steps on rollout rows feed the same (``executed``, shifted:
+:func:`train_view`, ``loop.batch_prev_actions``), so teacher forcing replays the rollout.
 
 Aggregation buffer (:class:`Buffer`)
 ------------------------------------
@@ -148,6 +151,15 @@ BUFFER_MODES: tuple[str, ...] = ("reservoir", "ring")
 STUDENT_POLICIES: tuple[str, ...] = ("greedy", "sample")
 FRAME_DTYPES: tuple[str, ...] = ("float32", "bfloat16")
 TRAIN_KEYS: tuple[str, ...] = ("ids", "lang_mask", "rgb", "depth", "actions", "valid")
+
+
+def train_view(b: Mapping[str, Any], ncfg: NavigatorConfig) -> dict[str, Any]:
+    """The :data:`TRAIN_KEYS` of batch / buffer rows ``b``, plus ``executed`` [B, T] for a
+    ``prev_action`` navigator when ``b`` has it (rollout rows: the previous action it is fed is
+    the executed one, not the expert label; stored expert episodes have none and use the labels,
+    ``loop.batch_prev_actions``)."""
+    keys = TRAIN_KEYS + (("executed",) if ncfg.prev_action and "executed" in b else ())
+    return {k: b[k] for k in keys}
 FRAME_KEYS: tuple[str, ...] = ("rgb", "depth")
 # env action id (expert.STOP / FORWARD / LEFT / RIGHT) -> navigator index (inverse of
 # closed_loop.NAVIGATOR_TO_ENV): stop -> 3, forward -> 0, left -> 1, right -> 2
@@ -322,12 +334,13 @@ def make_mixture_rollout(env: nav.NavEnv, ncfg: NavigatorConfig, ecfg: expert.Ex
             c0 = navigator.init_carry(lang, ncfg)
 
         def body(carry, k):  # noqa: ANN001, ANN202
-            s, c = carry
+            s, c, prev = carry  # prev [] int32: the action executed before this decision
             k_mix, k_stu = jax.random.split(k)
             rgb, depth = cl.navigator_frame_inputs(s.frame, ncfg)  # [1, h, w, 3], [1, dh, dw, 1]
             with student_scope():
                 vis = navigator.visual_tokens(p, rgb, depth, ncfg)[0]  # [H]
-                c, logits, _ = navigator.memory_step(p, c, vis, lang, ep.lang_mask, ncfg)
+                c, logits, _ = navigator.memory_step(p, c, vis, lang, ep.lang_mask, ncfg,
+                                                     prev_action=prev if ncfg.prev_action else None)
             logits = logits.astype(jnp.float32)  # [A]
             if student == "greedy":
                 a_stu = jnp.argmax(logits).astype(jnp.int32)
@@ -341,9 +354,10 @@ def make_mixture_rollout(env: nav.NavEnv, ncfg: NavigatorConfig, ecfg: expert.Ex
             executed = jnp.where(use_expert, label, a_stu)
             s2 = nav.step(env, s, to_env[executed])
             rec = _Step(rgb[0], depth[0], label, ~s.done, executed, a_stu, use_expert, pos, quat, s.subtask)
-            return (s2, c), rec
+            return (s2, c, executed), rec
 
-        (s_t, _), rec = jax.lax.scan(body, (s0, c0), jax.random.split(key, t_max))
+        none = jnp.int32(ncfg.num_actions)  # "no previous action" before the first decision
+        (s_t, _, _), rec = jax.lax.scan(body, (s0, c0, none), jax.random.split(key, t_max))
         return s_t.success, s_t.distance, rec
 
     batched = jax.vmap(one, in_axes=(None, 0, None, 0))
@@ -607,7 +621,7 @@ def buffer_step(params, opt_state: optim.OptState, buf: Buffer, key: jax.Array, 
     """One train step on ``batch_size`` episodes sampled from ``buf``: ``(params, opt_state, stats)``."""
     k_s, k_d = jax.random.split(key)
     b = buffer_sample(buf, k_s, batch_size)
-    return train_on_batch(params, opt_state, {k: b[k] for k in TRAIN_KEYS}, k_d, ncfg, ocfg)
+    return train_on_batch(params, opt_state, train_view(b, ncfg), k_d, ncfg, ocfg)
 
 
 def train_from_buffer(params, opt_state: optim.OptState, buf: Buffer, key: jax.Array, ncfg: NavigatorConfig,
@@ -651,7 +665,7 @@ def buffer_eval(params, buf: Buffer, ncfg: NavigatorConfig, rows: int) -> dict[s
     """Deterministic teacher-forced pass over the first ``rows`` rows of ``buf``: masked CE /
     accuracy over their valid steps below ``buf.size`` (``loss``, ``accuracy``, ``n_valid``)
     and the ``logits [rows, T, A]``."""
-    b = {k: (buf.data[k][:rows].astype(jnp.float32) if k in FRAME_KEYS else buf.data[k][:rows]) for k in TRAIN_KEYS}
+    b = {k: (v[:rows].astype(jnp.float32) if k in FRAME_KEYS else v[:rows]) for k, v in train_view(buf.data, ncfg).items()}
     valid = b["valid"] & (jnp.arange(rows) < buf.size)[:, None]
     logits = _batch_logits(params, b, ncfg, jax.random.key(0), deterministic=True)
     out = masked_cross_entropy(logits, b["actions"], valid)
@@ -873,7 +887,7 @@ def _run_phase(ph: Phase, n: int, st: RunState, roll: Callable, pool: Any, super
                                                              dcfg.train_steps, dcfg.batch_size)
             rec["buffer_size"] = int(jax.device_get(buf.size))
         else:  # imitation: one step on the fresh rollout itself
-            batch = {k: rows[k] for k in TRAIN_KEYS}
+            batch = train_view(rows, ncfg)
             with steps_scope():
                 params, opt_state, stats = batch_step(params, opt_state, batch, k_train, ncfg, ocfg)
         rec.update(_train_record(jax.device_get(stats)))

@@ -92,15 +92,25 @@ LOG_FILE = "log.jsonl"
 SPLITS = ("episode", "house")
 
 
+def batch_prev_actions(b, cfg: NavigatorConfig):
+    """[B, T] int32 action before each step of batch ``b`` for a ``prev_action`` navigator (None
+    for any other): the executed actions (``b["executed"]``, DAgger rollouts) or, in stored
+    expert episodes, the labels (the expert executed them), shifted by one step."""
+    if not cfg.prev_action:
+        return None
+    return navigator.previous_actions(b["executed"] if "executed" in b else b["actions"], cfg.num_actions)
+
+
 def _batch_logits(params, b, cfg: NavigatorConfig, key, deterministic: bool):
     n = b["ids"].shape[0]
     keys = jax.random.split(key, n)
+    prev = batch_prev_actions(b, cfg)  # [B, T] int32 or None
 
-    def one(ids, m, rgb, depth, k):
+    def one(ids, m, rgb, depth, k, p):
         return navigator.apply(params, ids, m, rgb, depth, cfg, deterministic=deterministic,
-                               key=None if deterministic else k).logits
+                               key=None if deterministic else k, prev_actions=p).logits
 
-    return jax.vmap(one)(b["ids"], b["lang_mask"], b["rgb"], b["depth"], keys)  # [B, T, A]
+    return jax.vmap(one)(b["ids"], b["lang_mask"], b["rgb"], b["depth"], keys, prev)  # [B, T, A]
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "ocfg"))
@@ -258,8 +268,9 @@ def vocab_fingerprint(tok: Tokenizer) -> dict[str, Any]:
 
 
 # NavigatorConfig fields added after checkpoints were first written. A checkpoint without one
-# was trained before it existed, i.e. with its default (float32 matmuls, no memory).
-ADDED_NAVIGATOR_FIELDS = ("compute_dtype", "memory", "memory_cfg")
+# was trained before it existed, i.e. with its default (float32 matmuls, no memory, no
+# previous-action input).
+ADDED_NAVIGATOR_FIELDS = ("compute_dtype", "memory", "memory_cfg", "prev_action")
 
 
 def with_added_defaults(nav: dict[str, Any]) -> dict[str, Any]:
