@@ -57,6 +57,9 @@ def test_params_shared_with_the_plain_model_plus_one_table():
     assert set(p) - set(q) == {"prev_action"}
     h = tiny().language.hidden_size
     assert p["prev_action"].shape == (5, h)  # 4 actions + "none"
+    # on the scale of the state it is added to (a LayerNorm output), not BERT's 0.02: at that
+    # scale a CPU pilot's navigator learned nothing from it in 300 steps (NOTES.md, session 43)
+    assert 0.7 < float(jnp.std(p["prev_action"])) < 1.3
     jax.tree.map(np.testing.assert_array_equal, {k: p[k] for k in q}, q)
 
 

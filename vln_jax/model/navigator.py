@@ -207,7 +207,10 @@ def init(key: jax.Array, cfg: NavigatorConfig) -> Params:
     if cfg.uses_topo:  # extra params from a folded key: the shared ones equal the plain model's
         params["topo"] = topo_memory.init(jax.random.fold_in(key, 7), h, lc.num_heads)
     if cfg.prev_action:  # [A + 1, H]: row A is "no previous action" (the first step)
-        params["prev_action"] = 0.02 * jax.random.normal(jax.random.fold_in(key, 8), (cfg.num_actions + 1, h))
+        # unit scale, as the state it is added to (a LayerNorm output); at BERT's 0.02 the table
+        # is 1/50 of the state and Adam moves it ~lr per step: in a 300-step CPU pilot (lr 3e-4)
+        # the navigator learned nothing from it (NOTES.md, session 43)
+        params["prev_action"] = jax.random.normal(jax.random.fold_in(key, 8), (cfg.num_actions + 1, h))
     return params
 
 
