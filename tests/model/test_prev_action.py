@@ -153,3 +153,14 @@ def test_train_navigator_flag_sets_the_config(tmp_path, monkeypatch):
         with pytest.raises(Stop):
             train_navigator.main(["--data", str(tmp_path / "d"), "--out", str(tmp_path / "o"), *flags])
     assert seen == [False, True]
+
+
+def test_dagger_checkpoints_from_before_the_field_resume_without_it():
+    from vln_jax.train import dagger as D
+
+    old = {"navigator": {"memory": "none"}, "dagger": {"iterations": 10}}
+    D.check_resume_config(old, {"navigator": {"memory": "none", "prev_action": False}, "dagger": {"iterations": 10}},
+                          "ck")
+    with pytest.raises(checkpoint.CheckpointError, match="prev_action"):
+        D.check_resume_config(old, {"navigator": {"memory": "none", "prev_action": True},
+                                    "dagger": {"iterations": 10}}, "ck")

@@ -788,6 +788,8 @@ def _resumable_part(cfg: Mapping[str, Any]) -> dict[str, Any]:
         d["dagger"].setdefault("matmul_precision", None)
     if "optim" in d:  # the same (session 42: unweighted before the field existed)
         d["optim"].setdefault("class_weights", None)
+    if isinstance(d.get("navigator"), dict):  # session 43: no previous-action input before the field
+        d["navigator"].setdefault("prev_action", False)
     return d
 
 
