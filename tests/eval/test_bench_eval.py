@@ -67,7 +67,8 @@ def test_model_flops_and_rates():
     agent = cl.navigator_agent(ncfg, False)
     frame = types.SimpleNamespace(rgb=jnp.zeros((vc.image_height, vc.image_width, 3), jnp.uint8),
                                   depth=jnp.ones((vc.depth_height, vc.depth_width), jnp.float32))
-    carry = (jnp.zeros(lc.hidden_size), jnp.zeros((lc.max_len, lc.hidden_size)), jnp.ones(lc.max_len, bool))
+    carry = (jnp.zeros(lc.hidden_size), jnp.zeros((lc.max_len, lc.hidden_size)), jnp.ones(lc.max_len, bool),
+             jnp.int32(ncfg.num_actions))  # (state, language, mask, previous action: none)
     ep = types.SimpleNamespace(ids=jnp.zeros(lc.max_len, jnp.int32), lang_mask=jnp.ones(lc.max_len, bool))
     f = bench_eval.model_flops(ncfg)
     state = types.SimpleNamespace(frame=frame)
