@@ -151,6 +151,14 @@ BUFFER_MODES: tuple[str, ...] = ("reservoir", "ring")
 STUDENT_POLICIES: tuple[str, ...] = ("greedy", "sample")
 FRAME_DTYPES: tuple[str, ...] = ("float32", "bfloat16")
 TRAIN_KEYS: tuple[str, ...] = ("ids", "lang_mask", "rgb", "depth", "actions", "valid")
+FRAME_KEYS: tuple[str, ...] = ("rgb", "depth")
+# env action id (expert.STOP / FORWARD / LEFT / RIGHT) -> navigator index (inverse of
+# closed_loop.NAVIGATOR_TO_ENV): stop -> 3, forward -> 0, left -> 1, right -> 2
+LOG_FILE = "log.jsonl"  # the run's log, and its copy in every checkpoint
+BUFFER_FILE = "buffer.npz"  # the aggregation buffer in a checkpoint
+CKPT_KEEP = 2  # step checkpoints kept (each holds a buffer: C * T frames)
+# DaggerConfig fields a resumed run may change: a plan's first phases do not depend on them
+RESUMABLE_FIELDS: tuple[str, ...] = ("iterations", "ckpt_every")
 
 
 def train_view(b: Mapping[str, Any], ncfg: NavigatorConfig) -> dict[str, Any]:
@@ -160,14 +168,6 @@ def train_view(b: Mapping[str, Any], ncfg: NavigatorConfig) -> dict[str, Any]:
     ``loop.batch_prev_actions``)."""
     keys = TRAIN_KEYS + (("executed",) if ncfg.prev_action and "executed" in b else ())
     return {k: b[k] for k in keys}
-FRAME_KEYS: tuple[str, ...] = ("rgb", "depth")
-# env action id (expert.STOP / FORWARD / LEFT / RIGHT) -> navigator index (inverse of
-# closed_loop.NAVIGATOR_TO_ENV): stop -> 3, forward -> 0, left -> 1, right -> 2
-LOG_FILE = "log.jsonl"  # the run's log, and its copy in every checkpoint
-BUFFER_FILE = "buffer.npz"  # the aggregation buffer in a checkpoint
-CKPT_KEEP = 2  # step checkpoints kept (each holds a buffer: C * T frames)
-# DaggerConfig fields a resumed run may change: a plan's first phases do not depend on them
-RESUMABLE_FIELDS: tuple[str, ...] = ("iterations", "ckpt_every")
 
 
 # ---------------------------------------------------------------------------------------------
