@@ -72,20 +72,13 @@ def teacher_forced_val(confusion_path: str) -> dict[str, Any] | None:
             "recall": {a: float(v) for a, v in recall.items()}}
 
 
-def class_weights(config_path: str) -> list[float] | None:
-    """The per-action loss weights of a training run (its ``config.json``'s ``optim.class_weights``;
-    None when unweighted or the file is not there)."""
-    if not os.path.exists(config_path):
-        return None
-    return _load(config_path).get("optim", {}).get("class_weights")
-
-
-def prev_action(config_path: str) -> bool:
-    """Whether a training run's navigator is fed its previous action (``navigator.prev_action``
-    in its ``config.json``; False when absent or the file is not there)."""
-    if not os.path.exists(config_path):
-        return False
-    return bool(_load(config_path).get("navigator", {}).get("prev_action", False))
+def training_settings(config_path: str) -> dict[str, Any]:
+    """What a training run's label shows, from its ``config.json`` (one read): ``class_weights``
+    (``optim.class_weights``; None when unweighted) and ``prev_action`` (``navigator.prev_action``;
+    False when absent). Both at their defaults when the file is not there."""
+    cfg = _load(config_path) if os.path.exists(config_path) else {}
+    return {"class_weights": cfg.get("optim", {}).get("class_weights"),
+            "prev_action": bool(cfg.get("navigator", {}).get("prev_action", False))}
 
 
 def _recall_text(recall: dict[str, float]) -> str:
@@ -126,8 +119,7 @@ def collect(folders: list[str]) -> dict[tuple[str, str], dict[str, Any]]:
                 "bank": res.get("bank"),
                 "teacher_forced": teacher_forced_val(
                     os.path.join(d, "runs", f"{task}.{tf_row}.tf", "confusion.json")),
-                "class_weights": class_weights(os.path.join(d, "runs", f"{task}.{tf_row}.tf", "config.json")),
-                "prev_action": prev_action(os.path.join(d, "runs", f"{task}.{tf_row}.tf", "config.json")),
+                **training_settings(os.path.join(d, "runs", f"{task}.{tf_row}.tf", "config.json")),
                 "cost": {"train_samples_per_s": train_samples_per_s(
                             os.path.join(d, "runs", f"{task}.{tf_row}.tf", "log.jsonl")),
                          "train_s": secs["train"], "dagger_s": secs["dagger"],
