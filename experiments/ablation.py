@@ -3,7 +3,7 @@
     python -m experiments.ablation --out DIR [--tasks r2r,long_horizon]
         [--rows baseline,dagger,short_long,topological,combined] [--train-episodes 869]
         [--eval-episodes 1000] [--preset small|paper] [--world paper|small] [--iterations 300]
-        [--batch-size 16] [--t-buckets 1] [--lr LR] [--class-weights W,W,W[,W]] [--prev-action] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
+        [--batch-size 16] [--t-buckets 1] [--lr LR] [--class-weights W,W,W[,W]] [--prev-action [all|stop]] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
         [--dagger-train-steps 8] [--dagger-buffer 256] [--dagger-ckpt-every 3]
         [--dagger-frame-dtype float32|bfloat16] [--gen-batch 1024] [--eval-batch 256] [--train-houses 64]
         [--eval-houses 16] [--bank-episodes 256] [--policy auto|standing|PATH]
@@ -120,9 +120,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--class-weights", default=None,
                     help="per-action loss weights of every teacher-forced and DAgger step, one per action "
                          "(forward,left,right[,stop]), e.g. 1,1,1,10 for long-horizon (default: unweighted)")
-    ap.add_argument("--prev-action", action="store_true",
+    ap.add_argument("--prev-action", nargs="?", const="all", default=None, choices=("all", "stop"),
                     help="every row's navigator is fed its previous action (train_navigator --prev-action; "
-                         "DAgger and evaluation take it from the checkpoint)")
+                         "'--prev-action stop': only whether it was a Stop; DAgger and evaluation take it "
+                         "from the checkpoint)")
     ap.add_argument("--lr", type=float, default=None, help="AdamW lr of every training step (default: the preset's, "
                     "vln_jax.train.config.PRESET_LR: small 3e-4, paper 1e-5; DAgger: its teacher-forced run's)")
     ap.add_argument("--dagger-schedule", default="dagger", choices=("dagger", "alternating", "two_stage"),
@@ -212,7 +213,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
                     "experiments.train_navigator", "--data", train_d, "--out", tf, "--preset", args.preset,
                     "--iterations", str(args.iterations), "--batch-size", str(args.batch_size),
                     "--t-buckets", str(args.t_buckets), "--memory", spec.memory, *opt, *mp,
-                    *(("--prev-action",) if args.prev_action else ()), "--no-progress"),
+                    *prev_action_argv(args.prev_action), "--no-progress"),
                     keep=tf))
             final = tf
             if spec.dagger:
@@ -235,6 +236,19 @@ def plan(args: argparse.Namespace) -> list[Step]:
             if r in args.rows:
                 steps.append(Step(f"{task}.{r}.eval", tuple(ev)))
     return steps
+
+
+def prev_action_argv(feed: str | None) -> tuple[str, ...]:
+    """train_navigator's flags for ``--prev-action [FEED]`` (None: not fed). Every action is the
+    bare flag, as before the feed existed, so those steps' markers still match."""
+    return () if feed is None else ("--prev-action",) if feed == "all" else ("--prev-action", feed)
+
+
+def prev_action_feed_of(argv: tuple[str, ...] | list[str]) -> str:
+    """The ``navigator.prev_action_feed`` a train step's argv asks for ("all" without the flag)."""
+    a = list(argv)
+    i = a.index("--prev-action") + 1 if "--prev-action" in a else len(a)
+    return a[i] if i < len(a) and a[i] in ("all", "stop") else "all"
 
 
 def tf_run(args: argparse.Namespace, task: str, row: str) -> str:
@@ -365,6 +379,7 @@ def adoption_mismatches(step: Step, run: str) -> list[str]:
               ("train.matmul_precision", tr.get("matmul_precision"), _flag(step, "--matmul-precision")),
               ("navigator.memory", nav.get("memory"), _flag(step, "--memory")),
               ("navigator.prev_action", bool(nav.get("prev_action", False)), "--prev-action" in step.argv),
+              ("navigator.prev_action_feed", nav.get("prev_action_feed", "all"), prev_action_feed_of(step.argv)),
               (f"navigator sizes (--preset {preset})",
                [nav.get("language", {}).get(k) for k in ("hidden_size", "num_layers")]
                + [nav.get("lxrt_layers"), nav.get("vision", {}).get("image_height")],

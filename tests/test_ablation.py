@@ -198,6 +198,14 @@ def test_adopt_a_run_trained_elsewhere(tmp_path):
     assert fed.argv[-2:] == ("--prev-action", "--no-progress") and "--prev-action" not in base.argv
     assert A.adoption_mismatches(fed, str(tmp_path / "cpu_base")) == [
         "navigator.prev_action: False, the step wants True"]
+    # fed only whether it was a Stop: its own argv value, compared with the run's feed
+    stop_fed = steps_of([*argv, "--prev-action", "stop"])["r2r.baseline.train"]
+    assert stop_fed.argv[-3:] == ("--prev-action", "stop", "--no-progress")
+    assert A.prev_action_feed_of(stop_fed.argv) == "stop" and A.prev_action_feed_of(fed.argv) == "all"
+    assert A.prev_action_feed_of(base.argv) == "all" and A.prev_action_argv(None) == ()
+    assert A.adoption_mismatches(stop_fed, str(tmp_path / "cpu_base")) == [
+        "navigator.prev_action: False, the step wants True",
+        "navigator.prev_action_feed: 'all', the step wants 'stop'"]
     os.remove(os.path.join(tmp_path / "short", "checkpoints", "best", "params.safetensors"))
     assert "params.safetensors: missing" in A.adoption_mismatches(sl, str(tmp_path / "short"))[0]
     # the table names the machine the training ran on
@@ -267,6 +275,30 @@ def test_table_from_reports(tmp_path):
     assert "not comparable" in open(str(tmp_path / "t2" / "table.md")).read()
 
 
+def test_table_reads_gzipped_reports_and_logs(tmp_path):
+    """A committed raw folder may keep results.json / log.jsonl gzipped; the table is the same."""
+    import gzip
+    import shutil
+
+    a = str(tmp_path / "a")
+    lh = {"sr": 0.001, "isr": 0.041, "csr": 0.031, "cgt": 0.028, "tar": 0.277, "ne": 4.856, "tasks": 1000}
+    fake_report(a, "long_horizon", "combined", lh, lh=True)
+    os.makedirs(os.path.join(a, "runs", "long_horizon.combined.tf"))
+    with open(os.path.join(a, "runs", "long_horizon.combined.tf", "log.jsonl"), "w") as f:
+        for sps in (0.1, 5.0, 30.0, 32.0, 40.0):
+            f.write(json.dumps({"kind": "train", "samples_per_s": sps}) + "\n")
+    plain = T.write_table([a], str(tmp_path / "plain"))
+    for p in (os.path.join(a, "eval", "long_horizon.combined", "results.json"),
+              os.path.join(a, "runs", "long_horizon.combined.tf", "log.jsonl")):
+        with open(p, "rb") as src, gzip.open(p + ".gz", "wb") as dst:
+            shutil.copyfileobj(src, dst)
+        os.remove(p)
+    packed = T.write_table([a], str(tmp_path / "packed"))
+    assert packed["rows"][0]["cost"]["train_samples_per_s"] == 32.0
+    assert packed["rows"][0]["summary"] == plain["rows"][0]["summary"]
+    assert open(str(tmp_path / "packed" / "table.md")).read() == open(str(tmp_path / "plain" / "table.md")).read()
+
+
 def write_confusion(run_dir, conf, with_summary=False):
     os.makedirs(run_dir, exist_ok=True)
     doc = {"actions": ["forward", "left", "right"], "confusion_true_by_pred": conf}
@@ -301,6 +333,11 @@ def test_table_shows_teacher_forced_accuracy_and_flags_collapse(tmp_path):
     assert rows["topological"]["prev_action"] and not rows["baseline"]["prev_action"]
     assert "| + topological memory [loss weights 1,2,1.5] [previous action fed] |" in md and "| 0.700 | 0.500 | F 0.80 / L 0.67 / R 0.50 |" in md
     assert "collapsed onto one action** " in md and "of baseline, dagger collapsed" in md
+    # a run fed only whether its previous action was a Stop says so
+    with open(os.path.join(a, "runs", "r2r.topological.tf", "config.json"), "w") as f:
+        json.dump({"navigator": {"prev_action": True, "prev_action_feed": "stop"}}, f)
+    T.write_table([a], str(tmp_path / "t3"))
+    assert "| + topological memory [previous Stop fed] |" in open(str(tmp_path / "t3" / "table.md")).read()
 
 
 def test_a_collapsed_teacher_forced_step_stops_the_table(tmp_path):

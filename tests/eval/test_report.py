@@ -39,6 +39,23 @@ def test_long_horizon_row_hand_computed():
     assert s["csr"] == pytest.approx(1 / 3) and s["cgt"] == pytest.approx(0.2)
     assert s["tar"] == pytest.approx((1.0 + 1 - 4 / 6 + 0.5) / 3)
     assert s["ne"] == pytest.approx((0.5 + 5.0 + 2.5) / 3)  # mean final NE of the subtasks reached
+    # actions [1, 1, 0, 1, 0, 1]: 4 forward moves, 2 Stops
+    assert r["action_counts"] == {"stop": 2, "move forward": 4, "turn left": 0, "turn right": 0}
+    assert s["action_share"] == pytest.approx({"stop": 1 / 3, "move forward": 2 / 3, "turn left": 0.0,
+                                               "turn right": 0.0})
+
+
+def test_action_shares_show_an_agent_spinning_in_place():
+    """Two episodes: one spins (10 left turns), one walks (3 forward, 1 right, a Stop): shares are
+    over all 15 decisions, not a mean of per-episode shares; a bad id names the field."""
+    spin = {"action_counts": R.action_counts(np.full(10, 2))}
+    walk = {"action_counts": R.action_counts([1, 1, 3, 1, 0])}
+    assert spin["action_counts"]["turn left"] == 10 and walk["action_counts"]["stop"] == 1
+    assert R.action_shares([spin, walk]) == pytest.approx(
+        {"stop": 1 / 15, "move forward": 3 / 15, "turn left": 10 / 15, "turn right": 1 / 15})
+    assert R.action_shares([{"action_counts": R.action_counts([])}])["stop"] == 0.0
+    with pytest.raises(ValueError, match=r"actions: ids must be in \[0, 3\], got 0..4"):
+        R.action_counts([0, 4])
 
 
 def test_unreached_subtasks_are_failures_with_tar_zero():
@@ -62,6 +79,7 @@ def test_r2r_rows_summary_breakdown_and_markdown(tmp_path):
     assert rows[1]["progress"] == pytest.approx(0.25) and rows[1]["fell"] == 1.0
     s = R.summarize(rows, long_horizon=False, d_s=1.0)
     assert s["overall"]["success"] == 0.5 and s["overall"]["episodes"] == 2
+    assert s["overall"]["action_share"]["move forward"] == 1.0 and s["by_mount"]["mast"]["action_share"]["stop"] == 0.0
     assert s["by_mount"]["head"]["success"] == 1.0 and s["by_mount"]["mast"]["ne"] == 4.0
     assert R.finite(s) and not R.finite({"a": [1.0, math.nan]})
     res = {"agent": "oracle", "split": "unseen", "long_horizon": False, "summary": s, "expert_recorded": s["overall"],

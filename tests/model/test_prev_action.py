@@ -164,3 +164,117 @@ def test_dagger_checkpoints_from_before_the_field_resume_without_it():
     with pytest.raises(checkpoint.CheckpointError, match="prev_action"):
         D.check_resume_config(old, {"navigator": {"memory": "none", "prev_action": True},
                                     "dagger": {"iterations": 10}}, "ck")
+
+
+def test_stop_feed_maps_every_other_action_to_none():
+    cfg = dataclasses.replace(tiny(True), prev_action_feed="stop")
+    prev = jnp.array([4, 0, 3, 1, 2, 3], jnp.int32)  # none, F, Stop, L, R, Stop
+    got = navigator.fed_previous_actions(prev, cfg)
+    np.testing.assert_array_equal(np.asarray(got), [4, 4, 3, 4, 4, 4 - 1])
+    assert got.dtype == jnp.int32
+    np.testing.assert_array_equal(np.asarray(navigator.fed_previous_actions(got, cfg)), np.asarray(got))  # idempotent
+    assert navigator.fed_previous_actions(prev, tiny(True)) is prev and navigator.fed_previous_actions(None, cfg) is None
+
+
+def test_stop_feed_config_errors_name_the_field():
+    with pytest.raises(ConfigError, match="navigator.prev_action_feed='stop' needs navigator.prev_action=true"):
+        dataclasses.replace(tiny(False), prev_action_feed="stop")
+    with pytest.raises(ConfigError, match=r"prev_action_feed='stop' needs the Stop action \(num_actions=4\); got num_actions=3"):
+        dataclasses.replace(tiny(True), num_actions=3, prev_action_feed="stop")
+    with pytest.raises(ConfigError, match="prev_action_feed"):
+        dataclasses.replace(tiny(True), prev_action_feed="turns")
+
+
+@pytest.mark.parametrize("memory", ["none", "topological"])
+def test_stop_feed_stepwise_equals_apply_and_only_a_stop_matters(memory):
+    """Fed only "was it a Stop": stepwise (raw previous actions in) equals apply; replacing a
+    non-Stop previous action by another non-Stop changes nothing, by a Stop changes the step."""
+    cfg = dataclasses.replace(tiny(True, memory), prev_action_feed="stop")
+    params = navigator.init(jax.random.key(1), cfg)
+    ids, mask, rgb, depth = inputs(cfg)
+    prev = navigator.previous_actions(jnp.asarray(ACTIONS), cfg.num_actions)  # [4, 0, 2, 3, 0]
+    want = jax.jit(lambda p, a: navigator.apply(p, ids, mask, rgb, depth, cfg, prev_actions=a).logits)
+
+    @jax.jit
+    def stepwise(p):
+        lang = navigator.encode_language(p, ids, mask, cfg)
+        vis = navigator.visual_tokens(p, rgb, depth, cfg)  # [T, H]
+        c, prev_a, out = navigator.init_carry(lang, cfg), jnp.int32(cfg.num_actions), []
+        for t in range(T):
+            c, logits, _ = navigator.memory_step(p, c, vis[t], lang, mask, cfg, prev_action=prev_a)
+            out.append(logits)
+            prev_a = jnp.asarray(ACTIONS[t])
+        return jnp.stack(out)
+
+    ref = np.asarray(want(params, prev))
+    np.testing.assert_allclose(np.asarray(stepwise(params)), ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(want(params, prev.at[1].set(1).at[2].set(1))), ref)  # F, R -> L, L
+    stop_before_1 = np.asarray(want(params, prev.at[1].set(3)))
+    np.testing.assert_array_equal(stop_before_1[0], ref[0])
+    assert np.abs(stop_before_1[1:] - ref[1:]).max(axis=-1).min() > 1e-6
+
+
+def test_closed_loop_agent_feeds_the_stop_only_input():
+    """The plain navigator's closed-loop step (``closed_loop.navigator_agent``): under the Stop
+    feed the decision after a forward move equals the one after a turn; after every action
+    they differ."""
+    from vln_jax.eval import closed_loop as cl
+
+    ids, mask, _, _ = inputs(tiny(True))
+    ep = type("Ep", (), {"ids": ids, "lang_mask": mask})()
+    key = jax.random.key(4)
+    frame = type("Frame", (), {"rgb": jax.random.randint(key, (48, 48, 3), 0, 255).astype(jnp.uint8),
+                               "depth": jax.random.uniform(key, (48, 48), minval=0.5, maxval=4.0)})()
+    state = type("State", (), {"frame": frame})()
+
+    def probs_after(cfg, prev):  # noqa: ANN001, ANN202
+        params = navigator.init(jax.random.key(5), dataclasses.replace(cfg, prev_action_feed="all"))
+        agent = cl.navigator_agent(cfg, long_horizon=True)
+        h, lang, m, _ = agent.init(params, ep)
+        return np.asarray(agent.act(params, (h, lang, m, jnp.int32(prev)), state, key)[1])
+
+    stop_only = dataclasses.replace(tiny(True), prev_action_feed="stop")
+    np.testing.assert_array_equal(probs_after(stop_only, 0), probs_after(stop_only, 1))  # F vs L: both "none"
+    assert np.abs(probs_after(stop_only, 0) - probs_after(stop_only, 3)).max() > 1e-6
+    assert np.abs(probs_after(tiny(True), 0) - probs_after(tiny(True), 1)).max() > 1e-6
+
+
+def test_train_navigator_stop_feed_flag_and_old_configs():
+    from experiments import train_navigator
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_train(cfg, *a, **kw):  # noqa: ANN001, ANN002, ANN003, ANN202
+        seen.append((cfg.prev_action, cfg.prev_action_feed))
+        raise Stop
+
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d, pytest.MonkeyPatch.context() as mp:
+        mp.setattr(loop, "train", fake_train)
+        for flags in (["--prev-action"], ["--prev-action", "stop"], ["--prev-action", "all"]):
+            with pytest.raises(Stop):
+                train_navigator.main(["--data", d + "/d", "--out", d + "/o", "--num-actions", "4", *flags])
+        # a 3-action (R2R) navigator has no Stop to feed: refused before training
+        assert train_navigator.main(["--data", d + "/d", "--out", d + "/o", "--num-actions", "3",
+                                     "--prev-action", "stop"]) == 2
+    assert seen == [(True, "all"), (True, "stop"), (True, "all")]
+    old = dataclasses.asdict(tiny(True))
+    del old["prev_action_feed"]  # a checkpoint written in session 43
+    assert loop.with_added_defaults(old)["prev_action_feed"] == "all"
+    loop.check_checkpoint({"navigator": old}, tiny(True), None, "ckpt")
+    with pytest.raises(checkpoint.CheckpointError, match="prev_action_feed"):
+        loop.check_checkpoint({"navigator": old}, dataclasses.replace(tiny(True), prev_action_feed="stop"), None, "ckpt")
+
+
+def test_dagger_checkpoints_from_before_the_feed_resume_fed_every_action():
+    from vln_jax.train import dagger as D
+
+    s43 = {"navigator": {"memory": "none", "prev_action": True}, "dagger": {"iterations": 10}}
+    now = {"navigator": {"memory": "none", "prev_action": True, "prev_action_feed": "all"}, "dagger": {"iterations": 10}}
+    D.check_resume_config(s43, now, "ck")
+    with pytest.raises(checkpoint.CheckpointError, match="prev_action_feed"):
+        D.check_resume_config(s43, {**now, "navigator": {**now["navigator"], "prev_action_feed": "stop"}}, "ck")

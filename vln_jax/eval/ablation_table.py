@@ -14,10 +14,13 @@ teacher-forced run's validation accuracy beside the majority-class floor
 navigator that never predicts Stop ends no subtask), and the table warns when that run collapsed
 onto one action, so a row that learned nothing cannot pass for a result. A run trained with
 per-action loss weights (``optim.class_weights`` in its ``config.json``) has them in its label.
+A report or training log kept gzipped (``results.json.gz``, ``log.jsonl.gz``: committed raw
+folders stay small) is read as if it were the plain file.
 """
 
 from __future__ import annotations
 
+import gzip
 import json
 import os
 from typing import Any
@@ -43,16 +46,33 @@ COST = (("train samples/s", "train_samples_per_s"), ("train s", "train_s"), ("DA
         ("carry KiB", "carry_kib"))
 
 
+def _found(path: str) -> str | None:
+    """``path``, else ``path + ".gz"`` when only the gzipped copy is there, else None."""
+    for p in (path, path + ".gz"):
+        if os.path.exists(p):
+            return p
+    return None
+
+
+def _open_text(path: str):
+    """``path`` (or its ``.gz`` copy, see :func:`_found`) opened for reading text."""
+    p = _found(path)
+    if p is None:
+        raise FileNotFoundError(path)
+    return gzip.open(p, "rt") if p.endswith(".gz") else open(p)
+
+
 def _load(path: str) -> Any:
-    with open(path) as f:
+    with _open_text(path) as f:
         return json.load(f)
 
 
 def train_samples_per_s(log_path: str, skip: int = 2) -> float | None:
     """Median samples/s of the teacher-forced iterations after the first ``skip`` (compile)."""
-    if not os.path.exists(log_path):
+    if _found(log_path) is None:
         return None
-    sps = [r["samples_per_s"] for r in map(json.loads, open(log_path)) if r.get("kind") == "train"]
+    with _open_text(log_path) as f:
+        sps = [r["samples_per_s"] for r in map(json.loads, f) if r.get("kind") == "train"]
     sps = sps[skip:] or sps
     return float(np.median(sps)) if sps else None
 
@@ -74,11 +94,14 @@ def teacher_forced_val(confusion_path: str) -> dict[str, Any] | None:
 
 def training_settings(config_path: str) -> dict[str, Any]:
     """What a training run's label shows, from its ``config.json`` (one read): ``class_weights``
-    (``optim.class_weights``; None when unweighted) and ``prev_action`` (``navigator.prev_action``;
-    False when absent). Both at their defaults when the file is not there."""
+    (``optim.class_weights``; None when unweighted), ``prev_action`` (``navigator.prev_action``;
+    False when absent) and ``prev_action_feed`` ("all" when absent); all at their defaults when
+    the file is not there."""
     cfg = _load(config_path) if os.path.exists(config_path) else {}
+    nav = cfg.get("navigator", {})
     return {"class_weights": cfg.get("optim", {}).get("class_weights"),
-            "prev_action": bool(cfg.get("navigator", {}).get("prev_action", False))}
+            "prev_action": bool(nav.get("prev_action", False)),
+            "prev_action_feed": nav.get("prev_action_feed", "all")}
 
 
 def _recall_text(recall: dict[str, float]) -> str:
@@ -95,7 +118,7 @@ def collect(folders: list[str]) -> dict[tuple[str, str], dict[str, Any]]:
             continue
         for name in sorted(os.listdir(ev)):
             p = os.path.join(ev, name, "results.json")
-            if "." not in name or not os.path.exists(p):
+            if "." not in name or _found(p) is None:
                 continue
             task, row = name.split(".", 1)
             res = _load(p)
@@ -168,7 +191,7 @@ def task_tables(entries: dict[tuple[str, str], dict[str, Any]], task: str) -> li
         if e.get("class_weights"):
             label += f" [loss weights {','.join(f'{w:g}' for w in e['class_weights'])}]"
         if e.get("prev_action"):
-            label += " [previous action fed]"
+            label += " [previous Stop fed]" if e.get("prev_action_feed") == "stop" else " [previous action fed]"
         body.append([label, e["episodes"], *[o.get(k) for _, k in metrics], d_sr,
                      acc, tf.get("majority_accuracy"), _recall_text(tf.get("recall", {})),
                      *[e["cost"][k] for _, k in COST]])

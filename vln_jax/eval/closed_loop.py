@@ -195,8 +195,8 @@ def navigator_agent(ncfg: NavigatorConfig, long_horizon: bool) -> Agent:
         p = navigator.compute_params(params, ncfg)
         rgb, depth = navigator_frame_inputs(state.frame, ncfg)
         vis = navigator.visual_tokens(p, rgb, depth, ncfg)[0]  # [H]
-        h, logits, (w_lang, w_vis) = navigator.step(p, h, vis, lang, mask,
-                                                    prev_action=prev if ncfg.prev_action else None)
+        fed = navigator.fed_previous_actions(prev, ncfg) if ncfg.prev_action else None
+        h, logits, (w_lang, w_vis) = navigator.step(p, h, vis, lang, mask, prev_action=fed)
         probs_a = jax.nn.softmax(logits.astype(jnp.float32))  # [A]
         probs = jnp.zeros(NUM_ENV_ACTIONS, jnp.float32).at[to_env].set(probs_a)  # [4] env order
         return ((h, lang, mask, own_choice(probs, to_env, long_horizon)), probs,

@@ -13,6 +13,9 @@ subtask index after every decision):
   the pose of the stop that ended subtask i - 1 otherwise; None if never reached), g_i (the
   expert's recorded actions on subtask i, for CGT). :func:`summarize` feeds these to
   ``metrics.long_horizon_metrics`` (SR, ISR, CSR, CGT, TAR exactly as defined there).
+- Both: ``action_counts`` (how often the agent took each action, :func:`action_counts`); the
+  summaries give the shares over all decisions (``action_share``), so an agent that spins in
+  place (turns, no forward moves, never a Stop) shows at a glance.
 
 :func:`summarize` gives the overall numbers and breakdowns by camera mount and (long-horizon)
 by task length (2 / 3 / 4 subtasks); :func:`write_markdown` the table; :func:`save_path_map`,
@@ -31,6 +34,7 @@ import jax
 import numpy as np
 
 from vln_jax.nav import metrics as M
+from vln_jax.nav.expert import ACTION_NAMES
 from vln_jax.sim_jit import sim_jit
 
 R2R_KEYS = ("success", "oracle_success", "ne", "spl", "progress", "path_length", "d0", "fell", "collisions",
@@ -41,11 +45,27 @@ LH_COLUMNS = (("SR", "sr"), ("ISR", "isr"), ("CSR", "csr"), ("CGT", "cgt"), ("TA
               ("NE (m)", "ne"), ("path (m)", "path_length"), ("fell", "fell"))
 
 
-def r2r_row(res: dict[str, Any], d_s: float) -> dict[str, float]:
+def action_counts(actions: Any) -> dict[str, int]:
+    """``{action name: times taken}`` of one episode (``actions`` [T]: env action ids,
+    ``expert.STOP`` / ``FORWARD`` / ``LEFT`` / ``RIGHT``)."""
+    a = np.asarray(actions, np.int64).ravel()
+    if a.size and (a.min() < 0 or a.max() >= len(ACTION_NAMES)):
+        raise ValueError(f"actions: ids must be in [0, {len(ACTION_NAMES) - 1}], got {a.min()}..{a.max()}")
+    return dict(zip(ACTION_NAMES, map(int, np.bincount(a, minlength=len(ACTION_NAMES)))))
+
+
+def action_shares(rows: Sequence[dict]) -> dict[str, float]:
+    """Each action's share of all decisions of ``rows`` (each with ``action_counts``)."""
+    total = {n: sum(r["action_counts"][n] for r in rows) for n in ACTION_NAMES}
+    n_all = sum(total.values())
+    return {n: (c / n_all if n_all else 0.0) for n, c in total.items()}
+
+
+def r2r_row(res: dict[str, Any], d_s: float) -> dict[str, Any]:
     """Metrics of one R2R-style episode (``res``: one ``episode_results`` dict)."""
     m = M.episode_metrics(res["dist"], res["xy"], res["valid"], res["gt_length"], d_s)
     m.update(fell=float(res["fell"]), collisions=float(res["collisions"]), decisions=float(len(res["actions"])))
-    return {k: m[k] for k in R2R_KEYS}
+    return {**{k: m[k] for k in R2R_KEYS}, "action_counts": action_counts(res["actions"])}
 
 
 def lh_row(res: dict[str, Any], subtask: np.ndarray, gt_steps: np.ndarray, d_s: float) -> dict[str, Any]:
@@ -76,18 +96,18 @@ def lh_row(res: dict[str, Any], subtask: np.ndarray, gt_steps: np.ndarray, d_s: 
     return {"success": float(all(succ)), "subtask_success": succ, "subtask_ne": ne, "subtask_gt": gt,
             "gt_steps": [float(g) for g in gt_steps[:n]], "subtask_tar": tars, "n_subtasks": n,
             "path_length": length, "fell": float(res["fell"]), "collisions": float(res["collisions"]),
-            "decisions": float(len(res["actions"]))}
+            "decisions": float(len(res["actions"])), "action_counts": action_counts(res["actions"])}
 
 
 def _mean(rows: Sequence[dict], key: str) -> float:
     return float(np.mean([r[key] for r in rows]))
 
 
-def r2r_summary(rows: Sequence[dict]) -> dict[str, float]:
-    return M.aggregate([{k: r[k] for k in R2R_KEYS} for r in rows])
+def r2r_summary(rows: Sequence[dict]) -> dict[str, Any]:
+    return {**M.aggregate([{k: r[k] for k in R2R_KEYS} for r in rows]), "action_share": action_shares(rows)}
 
 
-def lh_summary(rows: Sequence[dict], d_s: float) -> dict[str, float]:
+def lh_summary(rows: Sequence[dict], d_s: float) -> dict[str, Any]:
     out = M.long_horizon_metrics([r["subtask_success"] for r in rows], [r["gt_steps"] for r in rows],
                                  [r["subtask_ne"] for r in rows], [r["subtask_gt"] for r in rows], d_s)
     for k in ("path_length", "fell", "collisions", "decisions"):
@@ -95,6 +115,7 @@ def lh_summary(rows: Sequence[dict], d_s: float) -> dict[str, float]:
     reached = [float(x) for r in rows for x in r["subtask_ne"] if x is not None]
     out["ne"] = float(np.mean(reached)) if reached else None  # mean final NE of the subtasks reached
     out["episodes"] = len(rows)
+    out["action_share"] = action_shares(rows)
     return out
 
 

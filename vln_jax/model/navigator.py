@@ -48,6 +48,14 @@ previous action (:func:`previous_actions` of the labels), DAgger the executed on
 loop its own previous choice. Applies to every memory variant (the state is conditioned before
 the graph read).
 
+What is fed (``NavigatorConfig.prev_action_feed``): ``"all"`` (default) every previous action;
+``"stop"`` only whether it was a Stop (the Stop row after a Stop, the "none" row otherwise:
+:func:`fed_previous_actions`), i.e. a "new subtask" signal in long-horizon mode. On the 1000
+long-horizon evaluation tasks (session 44) the Stop-weighted baseline fed every action copied
+its first turn for all 160 decisions of every episode (no forward move, no Stop): expert turns
+come in runs, so "turned before" predicts "turn now" in teacher forcing, and in closed loop
+the navigator feeds itself that turn forever. A Stop-only input cannot loop that way.
+
 Bad input: :func:`apply` checks the shapes and dtypes of its inputs (static under jit) and
 raises a ``ValueError`` naming the argument, what it got and the expected shape / dtype.
 """
@@ -74,6 +82,7 @@ Params = dict
 
 COMPUTE_DTYPES: tuple[str, ...] = ("float32", "bfloat16")
 MEMORY_KINDS: tuple[str, ...] = ("none", "short_long", "topological", "combined")
+PREV_ACTION_FEEDS: tuple[str, ...] = ("all", "stop")  # NavigatorConfig.prev_action_feed
 
 
 # NavigatorConfig.scan_unroll = 0 resolves to this per JAX backend (others: 1)
@@ -100,6 +109,8 @@ class NavigatorConfig:
     scan_unroll: int = 0
     # condition the recurrent state on the previous action (see the module docstring)
     prev_action: bool = False
+    # what of it is fed: "all" (every action) or "stop" (only whether it was a Stop; 4 actions)
+    prev_action_feed: str = "all"
 
     def __post_init__(self) -> None:
         _check_int(self, "lxrt_layers", 1, 24)
@@ -110,6 +121,12 @@ class NavigatorConfig:
         _check_choice(self, "memory", MEMORY_KINDS)
         if not isinstance(self.prev_action, bool):
             raise ConfigError(f"navigator.prev_action={self.prev_action!r}: must be true or false")
+        _check_choice(self, "prev_action_feed", PREV_ACTION_FEEDS)
+        if self.prev_action_feed == "stop" and self.num_actions != 4:
+            raise ConfigError(f"navigator.prev_action_feed='stop' needs the Stop action (num_actions=4); "
+                              f"got num_actions={self.num_actions}")
+        if self.prev_action_feed != "all" and not self.prev_action:
+            raise ConfigError(f"navigator.prev_action_feed={self.prev_action_feed!r} needs navigator.prev_action=true")
         if not isinstance(self.memory_cfg, MemoryConfig):
             raise ConfigError(f"navigator.memory_cfg={self.memory_cfg!r}: must be a MemoryConfig")
 
@@ -222,6 +239,16 @@ def previous_actions(actions: jax.Array, num_actions: int) -> jax.Array:
     return jnp.concatenate([first, a[..., :-1]], axis=-1)
 
 
+def fed_previous_actions(prev: jax.Array | None, cfg: NavigatorConfig) -> jax.Array | None:
+    """prev [...] int32 (in [0, A]; A = none) -> what the navigator is fed, same shape: ``prev``
+    itself for ``prev_action_feed="all"``; for ``"stop"`` the Stop index (A - 1) where it was a
+    Stop and A (none) everywhere else. Idempotent; None stays None."""
+    if prev is None or cfg.prev_action_feed == "all":
+        return prev
+    stop = cfg.num_actions - 1
+    return jnp.where(jnp.asarray(prev) == stop, stop, cfg.num_actions).astype(jnp.int32)
+
+
 def condition_state(params: Params, state: jax.Array, prev_action: jax.Array | None) -> jax.Array:
     """state [H] + the embedding of prev_action [] int32 (in [0, A]; A = none); the state
     unchanged for ``prev_action=None`` (a model without ``prev_action``)."""
@@ -251,7 +278,9 @@ def step(params: Params, state: jax.Array, visual: jax.Array, lang: jax.Array, l
     """One recurrent step: state [H], visual [H] -> (new state [H], logits [A], weights).
     ``lang_kv``: :func:`lxrt.language_kv` of ``lang``, projected once per episode (None: this
     step projects the language keys / values itself; same result). ``prev_action`` [] int32:
-    the action before this step (only for a ``prev_action`` model; :func:`condition_state`)."""
+    what is fed of the action before this step (only for a ``prev_action`` model; already
+    :func:`fed_previous_actions`: :func:`apply` and :func:`memory_step` do it, a caller of this
+    step does it itself; :func:`condition_state`)."""
     state = condition_state(params, state, prev_action)
     x = jnp.stack([state, visual])  # [2, H]
     x, (w_cross, w_self) = lxrt.apply(params["lxrt"], x, lang, lang_mask, kv=lang_kv)
@@ -279,6 +308,7 @@ def apply(params: Params, ids: jax.Array, mask: jax.Array, rgb: jax.Array, depth
     check_inputs(ids, mask, rgb, depth, cfg)
     _check_prev_actions(prev_actions, jnp.shape(rgb)[0], cfg)
     _check_bank(bank, cfg)
+    prev_actions = fed_previous_actions(prev_actions, cfg)
     params = compute_params(params, cfg)
     lang = encode_language(params, ids, mask, cfg)  # [L, H]
     vis = visual_tokens(params, rgb, depth, cfg, deterministic=deterministic, key=key)  # [T, H]
@@ -374,6 +404,7 @@ def memory_step(params: Params, carry: Carry, visual: jax.Array, lang: jax.Array
     if cfg.prev_action != (prev_action is not None):
         raise ValueError(f"navigator.memory_step: navigator.prev_action={cfg.prev_action} but prev_action "
                          f"{'missing' if prev_action is None else 'given'}")
+    prev_action = fed_previous_actions(prev_action, cfg)
     if cfg.memory == "none":
         state, logits, w = step(params, carry.state, visual, lang, lang_mask, lang_kv, prev_action)
         return Carry(state, None, None), logits, w

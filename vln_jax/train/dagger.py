@@ -790,6 +790,7 @@ def _resumable_part(cfg: Mapping[str, Any]) -> dict[str, Any]:
         d["optim"].setdefault("class_weights", None)
     if isinstance(d.get("navigator"), dict):  # session 43: no previous-action input before the field
         d["navigator"].setdefault("prev_action", False)
+        d["navigator"].setdefault("prev_action_feed", "all")  # session 44: every action before the field
     return d
 
 

@@ -270,7 +270,7 @@ def vocab_fingerprint(tok: Tokenizer) -> dict[str, Any]:
 # NavigatorConfig fields added after checkpoints were first written. A checkpoint without one
 # was trained before it existed, i.e. with its default (float32 matmuls, no memory, no
 # previous-action input).
-ADDED_NAVIGATOR_FIELDS = ("compute_dtype", "memory", "memory_cfg", "prev_action")
+ADDED_NAVIGATOR_FIELDS = ("compute_dtype", "memory", "memory_cfg", "prev_action", "prev_action_feed")
 
 
 def with_added_defaults(nav: dict[str, Any]) -> dict[str, Any]:
