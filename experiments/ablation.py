@@ -122,8 +122,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
                          "(forward,left,right[,stop]), e.g. 1,1,1,10 for long-horizon (default: unweighted)")
     ap.add_argument("--prev-action", nargs="?", const="all", default=None, choices=("all", "stop"),
                     help="every row's navigator is fed its previous action (train_navigator --prev-action; "
-                         "'--prev-action stop': only whether it was a Stop; DAgger and evaluation take it "
-                         "from the checkpoint)")
+                         "'--prev-action stop': only whether it was a Stop, long_horizon only; DAgger and "
+                         "evaluation take it from the checkpoint; overrides after it must follow '--')")
     ap.add_argument("--lr", type=float, default=None, help="AdamW lr of every training step (default: the preset's, "
                     "vln_jax.train.config.PRESET_LR: small 3e-4, paper 1e-5; DAgger: its teacher-forced run's)")
     ap.add_argument("--dagger-schedule", default="dagger", choices=("dagger", "alternating", "two_stage"),
@@ -180,6 +180,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
             parse_class_weights(args.class_weights, "--class-weights", counts.pop())
         except ConfigError as e:
             raise SystemExit(f"error: {e}") from None
+    if args.prev_action == "stop" and "r2r" in args.tasks:  # refused before any dataset is made
+        raise SystemExit("error: --prev-action stop: r2r navigators have no Stop action (3 actions); "
+                         "use --tasks long_horizon")
     args.work = args.work or os.path.join(args.out, "work")
     return args
 

@@ -173,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
                                   memory=args.memory, prev_action=args.prev_action is not None,
                                   prev_action_feed=args.prev_action or "all")
     except ConfigError as e:
-        print(f"error: --prev-action {args.prev_action}: {e}", file=sys.stderr)
+        print(f"error: {e}", file=sys.stderr)
         return 2
     from vln_jax.train.interrupt import TrainingStopped
 

@@ -4,6 +4,7 @@ only for the MGDM rows, one shared evaluation dataset), the resume / skip / fail
 a step, and the table built from hand-written reports (SR deltas, cost columns, the
 long-horizon breakdown, the warning when rows were evaluated on different datasets)."""
 
+import dataclasses
 import json
 import os
 
@@ -77,6 +78,7 @@ def test_matmul_precision_reaches_the_navigator_steps_only(tmp_path):
     (["--tasks", "vln"], "--tasks"),
     (["--iterations", "0"], "--iterations=0"),
     (["--dagger-ckpt-every", "-1"], "--dagger-ckpt-every=-1"),
+    (["--prev-action", "stop"], "--prev-action stop: r2r navigators have no Stop"),  # default tasks: r2r too
 ])
 def test_bad_flags_name_the_flag(tmp_path, argv, msg, capsys):
     with pytest.raises(SystemExit) as e:
@@ -199,8 +201,10 @@ def test_adopt_a_run_trained_elsewhere(tmp_path):
     assert A.adoption_mismatches(fed, str(tmp_path / "cpu_base")) == [
         "navigator.prev_action: False, the step wants True"]
     # fed only whether it was a Stop: its own argv value, compared with the run's feed
-    stop_fed = steps_of([*argv, "--prev-action", "stop"])["r2r.baseline.train"]
-    assert stop_fed.argv[-3:] == ("--prev-action", "stop", "--no-progress")
+    lh_stop = steps_of(["--out", out, "--tasks", "long_horizon", "--prev-action", "stop"])["long_horizon.baseline.train"]
+    assert lh_stop.argv[-3:] == ("--prev-action", "stop", "--no-progress")
+    # (r2r refuses the Stop feed; the argv of such a step against this run, for the comparison)
+    stop_fed = dataclasses.replace(fed, argv=(*fed.argv[:-1], "stop", "--no-progress"))
     assert A.prev_action_feed_of(stop_fed.argv) == "stop" and A.prev_action_feed_of(fed.argv) == "all"
     assert A.prev_action_feed_of(base.argv) == "all" and A.prev_action_argv(None) == ()
     assert A.adoption_mismatches(stop_fed, str(tmp_path / "cpu_base")) == [

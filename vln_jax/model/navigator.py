@@ -50,11 +50,13 @@ the graph read).
 
 What is fed (``NavigatorConfig.prev_action_feed``): ``"all"`` (default) every previous action;
 ``"stop"`` only whether it was a Stop (the Stop row after a Stop, the "none" row otherwise:
-:func:`fed_previous_actions`), i.e. a "new subtask" signal in long-horizon mode. On the 1000
-long-horizon evaluation tasks (session 44) the Stop-weighted baseline fed every action copied
-its first turn for all 160 decisions of every episode (no forward move, no Stop): expert turns
-come in runs, so "turned before" predicts "turn now" in teacher forcing, and in closed loop
-the navigator feeds itself that turn forever. A Stop-only input cannot loop that way.
+:func:`fed_previous_actions`), i.e. a "new subtask" signal in long-horizon mode. Fed every
+action, session 44's Stop-weighted long-horizon baseline spun in place: on the 1000 evaluation
+tasks every episode ran the 160-decision budget with a 2.5 m mean path (no collision), and
+each of the 16 re-evaluated with action counts repeated one turn 160 times (no forward move, no
+Stop). Expert turns come in runs, so "turned before" predicts "turn now" in teacher forcing,
+and in closed loop the navigator feeds itself that turn forever. A Stop-only input cannot loop
+that way.
 
 Bad input: :func:`apply` checks the shapes and dtypes of its inputs (static under jit) and
 raises a ``ValueError`` naming the argument, what it got and the expected shape / dtype.
