@@ -45,6 +45,23 @@ def inputs(cfg: navigator.NavigatorConfig, seed: int = 0):
 ACTIONS = np.array([0, 2, 3, 0, 1], np.int32)  # executed: forward, right, stop, forward, left
 
 
+def stepwise_logits(params, cfg, ids, mask, rgb, depth):  # noqa: ANN001, ANN201
+    """[T, A]: the closed loop's view, :func:`navigator.memory_step` one step at a time, fed the
+    raw previous action of ``ACTIONS`` ("none" first), jitted."""
+    @jax.jit
+    def run(p):  # noqa: ANN001, ANN202
+        lang = navigator.encode_language(p, ids, mask, cfg)
+        vis = navigator.visual_tokens(p, rgb, depth, cfg)  # [T, H]
+        c, prev_a, out = navigator.init_carry(lang, cfg), jnp.int32(cfg.num_actions), []
+        for t in range(T):
+            c, logits, _ = navigator.memory_step(p, c, vis[t], lang, mask, cfg, prev_action=prev_a)
+            out.append(logits)
+            prev_a = jnp.asarray(ACTIONS[t])
+        return jnp.stack(out)
+
+    return run(params)
+
+
 def test_previous_actions_shift_in_none_first():
     got = navigator.previous_actions(jnp.array([[0, 3, 1], [2, 2, 0]]), 4)
     np.testing.assert_array_equal(np.asarray(got), [[4, 0, 3], [4, 2, 2]])
@@ -78,20 +95,9 @@ def test_stepwise_with_its_previous_actions_equals_apply(memory):
     ids, mask, rgb, depth = inputs(cfg)
     prev = navigator.previous_actions(jnp.asarray(ACTIONS), cfg.num_actions)  # [T]
     want = jax.jit(lambda p, a: navigator.apply(p, ids, mask, rgb, depth, cfg, prev_actions=a).logits)
-
-    @jax.jit
-    def stepwise(p):
-        lang = navigator.encode_language(p, ids, mask, cfg)
-        vis = navigator.visual_tokens(p, rgb, depth, cfg)  # [T, H]
-        c, prev_a, out = navigator.init_carry(lang, cfg), jnp.int32(cfg.num_actions), []
-        for t in range(T):  # the closed loop: its own previous action, "none" first
-            c, logits, _ = navigator.memory_step(p, c, vis[t], lang, mask, cfg, prev_action=prev_a)
-            out.append(logits)
-            prev_a = jnp.asarray(ACTIONS[t])
-        return jnp.stack(out)
-
     ref = np.asarray(want(params, prev))
-    np.testing.assert_allclose(np.asarray(stepwise(params)), ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(stepwise_logits(params, cfg, ids, mask, rgb, depth)), ref,
+                               rtol=1e-5, atol=1e-6)
     # the input matters from the second step on: another action before step 1 leaves step 0
     # and changes every later step
     other = np.asarray(want(params, prev.at[1].set(3)))
@@ -194,20 +200,9 @@ def test_stop_feed_stepwise_equals_apply_and_only_a_stop_matters(memory):
     ids, mask, rgb, depth = inputs(cfg)
     prev = navigator.previous_actions(jnp.asarray(ACTIONS), cfg.num_actions)  # [4, 0, 2, 3, 0]
     want = jax.jit(lambda p, a: navigator.apply(p, ids, mask, rgb, depth, cfg, prev_actions=a).logits)
-
-    @jax.jit
-    def stepwise(p):
-        lang = navigator.encode_language(p, ids, mask, cfg)
-        vis = navigator.visual_tokens(p, rgb, depth, cfg)  # [T, H]
-        c, prev_a, out = navigator.init_carry(lang, cfg), jnp.int32(cfg.num_actions), []
-        for t in range(T):
-            c, logits, _ = navigator.memory_step(p, c, vis[t], lang, mask, cfg, prev_action=prev_a)
-            out.append(logits)
-            prev_a = jnp.asarray(ACTIONS[t])
-        return jnp.stack(out)
-
     ref = np.asarray(want(params, prev))
-    np.testing.assert_allclose(np.asarray(stepwise(params)), ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(stepwise_logits(params, cfg, ids, mask, rgb, depth)), ref,
+                               rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(want(params, prev.at[1].set(1).at[2].set(1))), ref)  # F, R -> L, L
     stop_before_1 = np.asarray(want(params, prev.at[1].set(3)))
     np.testing.assert_array_equal(stop_before_1[0], ref[0])
