@@ -151,3 +151,5 @@ def test_action_space_mismatch_is_an_error(setup):
     _, _, ncfg = setup
     with pytest.raises(ValueError, match="num_actions=3"):
         cl.navigator_agent(ncfg, long_horizon=True)
+    with pytest.raises(ValueError, match="navigator.memory='topological'; a memory navigator steps"):
+        cl.navigator_agent(dataclasses.replace(ncfg, memory="topological"), long_horizon=False)

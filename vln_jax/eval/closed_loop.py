@@ -170,6 +170,9 @@ def navigator_frame_inputs(frame, ncfg: NavigatorConfig) -> tuple[jax.Array, jax
 
 def navigator_agent(ncfg: NavigatorConfig, long_horizon: bool) -> Agent:
     """Recurrent-VLN-BERT: language encoded once, one visual token and one LXRT step per decision."""
+    if ncfg.memory != "none":
+        raise ValueError(f"navigator_agent: navigator.memory={ncfg.memory!r}; a memory navigator steps "
+                         f"through memory_navigator_agent")
     if long_horizon and ncfg.num_actions != 4:
         raise ValueError(
             f"navigator_agent: long-horizon tasks need a 4-action checkpoint (with stop); "
@@ -195,8 +198,11 @@ def navigator_agent(ncfg: NavigatorConfig, long_horizon: bool) -> Agent:
         p = navigator.compute_params(params, ncfg)
         rgb, depth = navigator_frame_inputs(state.frame, ncfg)
         vis = navigator.visual_tokens(p, rgb, depth, ncfg)[0]  # [H]
-        fed = navigator.fed_previous_actions(prev, ncfg) if ncfg.prev_action else None
-        h, logits, (w_lang, w_vis) = navigator.step(p, h, vis, lang, mask, prev_action=fed)
+        # memory_step of a memory-free navigator is exactly navigator.step, plus what a
+        # prev_action navigator is fed (navigator.fed_previous_actions), done in one place there
+        c, logits, (w_lang, w_vis) = navigator.memory_step(p, navigator.Carry(h, None, None), vis, lang, mask, ncfg,
+                                                           prev_action=prev if ncfg.prev_action else None)
+        h = c.state
         probs_a = jax.nn.softmax(logits.astype(jnp.float32))  # [A]
         probs = jnp.zeros(NUM_ENV_ACTIONS, jnp.float32).at[to_env].set(probs_a)  # [4] env order
         return ((h, lang, mask, own_choice(probs, to_env, long_horizon)), probs,

@@ -281,8 +281,8 @@ def step(params: Params, state: jax.Array, visual: jax.Array, lang: jax.Array, l
     ``lang_kv``: :func:`lxrt.language_kv` of ``lang``, projected once per episode (None: this
     step projects the language keys / values itself; same result). ``prev_action`` [] int32:
     what is fed of the action before this step (only for a ``prev_action`` model; already
-    :func:`fed_previous_actions`: :func:`apply` and :func:`memory_step` do it, a caller of this
-    step does it itself; :func:`condition_state`)."""
+    :func:`fed_previous_actions`: :func:`apply` and :func:`memory_step`, the callers, do it;
+    step through :func:`memory_step` to feed raw previous actions; :func:`condition_state`)."""
     state = condition_state(params, state, prev_action)
     x = jnp.stack([state, visual])  # [2, H]
     x, (w_cross, w_self) = lxrt.apply(params["lxrt"], x, lang, lang_mask, kv=lang_kv)
