@@ -3,7 +3,7 @@
     python -m experiments.ablation --out DIR [--tasks r2r,long_horizon]
         [--rows baseline,dagger,short_long,topological,combined] [--train-episodes 869]
         [--eval-episodes 1000] [--preset small|paper] [--world paper|small] [--iterations 300]
-        [--batch-size 16] [--t-buckets 1] [--lr LR] [--class-weights W,W,W[,W]] [--prev-action [all|stop]] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
+        [--batch-size 16] [--t-buckets 1] [--lr LR] [--class-weights W,W,W[,W]] [--mirror P] [--prev-action [all|stop]] [--dagger-schedule dagger|alternating|two_stage] [--dagger-iterations 10] [--dagger-rollout-batch 64]
         [--dagger-train-steps 8] [--dagger-buffer 256] [--dagger-ckpt-every 3]
         [--dagger-frame-dtype float32|bfloat16] [--gen-batch 1024] [--eval-batch 256] [--train-houses 64]
         [--eval-houses 16] [--bank-episodes 256] [--policy auto|standing|PATH]
@@ -120,6 +120,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--class-weights", default=None,
                     help="per-action loss weights of every teacher-forced and DAgger step, one per action "
                          "(forward,left,right[,stop]), e.g. 1,1,1,10 for long-horizon (default: unweighted)")
+    ap.add_argument("--mirror", type=float, default=None,
+                    help="probability that a training episode is fed left/right mirrored, in every teacher-forced "
+                         "and DAgger step (train_navigator --mirror; default: off)")
     ap.add_argument("--prev-action", nargs="?", const="all", default=None, choices=("all", "stop"),
                     help="every row's navigator is fed its previous action (train_navigator --prev-action; "
                          "'--prev-action stop': only whether it was a Stop, long_horizon only; DAgger and "
@@ -180,6 +183,8 @@ def parse(argv: list[str]) -> argparse.Namespace:
             parse_class_weights(args.class_weights, "--class-weights", counts.pop())
         except ConfigError as e:
             raise SystemExit(f"error: {e}") from None
+    if args.mirror is not None and not 0.0 <= args.mirror <= 1.0:
+        raise SystemExit(f"error: --mirror={args.mirror}: must be a probability in [0, 1]")
     if args.prev_action == "stop" and "r2r" in args.tasks:  # refused before any dataset is made
         raise SystemExit("error: --prev-action stop: r2r navigators have no Stop action (3 actions); "
                          "use --tasks long_horizon")
@@ -192,6 +197,7 @@ def plan(args: argparse.Namespace) -> list[Step]:
     w = args.work
     opt = () if args.lr is None else ("--lr", repr(args.lr))  # the training steps' optimiser / loss flags
     opt += () if args.class_weights is None else ("--class-weights", args.class_weights)
+    opt += () if not args.mirror else ("--mirror", repr(args.mirror))
     mp = () if args.matmul_precision is None else ("--matmul-precision", args.matmul_precision)
     steps: list[Step] = []
     for task in args.tasks:
@@ -396,6 +402,9 @@ def adoption_mismatches(step: Step, run: str) -> list[str]:
     have_w = cfg.get("optim", {}).get("class_weights")
     if (None if have_w is None else [float(v) for v in have_w]) != want_w:
         out.append(f"optim.class_weights: {have_w!r}, the step wants {want_w!r}")
+    want_m, have_m = float(_flag(step, "--mirror") or 0.0), float(cfg.get("optim", {}).get("mirror", 0.0))
+    if have_m != want_m:
+        out.append(f"optim.mirror: {have_m!r}, the step wants {want_m!r}")
     return out
 
 

@@ -2,7 +2,7 @@
 
     python -m experiments.train_dagger --data DIR --out DIR [--schedule dagger|alternating|two_stage]
         [--preset small|paper] [--init CHECKPOINT] [--episodes N] [--policy auto|standing|PATH]
-        [--lr LR] [--class-weights W,W,W[,W]] [--t-max N] [--render-batch 256] [--supervised-device-gib 8] [--no-progress]
+        [--lr LR] [--class-weights W,W,W[,W]] [--mirror P] [--t-max N] [--render-batch 256] [--supervised-device-gib 8] [--no-progress]
         [--iterations 10] [--beta0 1.0] [--beta-decay 0.5] [--rollout-batch 8] [--decisions T]
         [--student greedy|sample] [--temperature 1.0] [--buffer-capacity 64]
         [--buffer-mode reservoir|ring] [--frame-dtype float32|bfloat16] [--train-steps 8]
@@ -71,6 +71,10 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
                     help="per-action loss weights, one per navigator action (forward,left,right[,stop]), "
                          "e.g. 1,1,1,10 (default: with --init, the weights its teacher-forced run used; "
                          "else unweighted)")
+    ap.add_argument("--mirror", type=float, default=None,
+                    help="probability in [0, 1] that a training episode (rollout or stored) is fed "
+                         "left/right mirrored (vln_jax.train.mirror; default: with --init, what its "
+                         "teacher-forced run used; else 0, off)")
     ap.add_argument("--t-max", type=int, default=None, help="steps per stored expert episode (default: longest)")
     ap.add_argument("--render-batch", type=int, default=256, help="cameras per re-render call (stored data)")
     ap.add_argument("--supervised-device-gib", type=float, default=8.0,
@@ -105,6 +109,8 @@ def dagger_config(args: argparse.Namespace, names: list[str]):  # noqa: ANN201
         from vln_jax.train.config import parse_class_weights
 
         parse_class_weights(args.class_weights, "--class-weights")
+    if args.mirror is not None and not 0.0 <= args.mirror <= 1.0:
+        raise ConfigError(f"--mirror={args.mirror!r}: must be a probability in [0, 1]")
     if not os.path.isdir(args.data):
         raise ConfigError(f"--data {args.data}: no such dataset folder")
     return dcfg
@@ -120,7 +126,7 @@ def build(args: argparse.Namespace, dcfg, log=print):  # noqa: ANN001, ANN201
     from vln_jax.model import navigator
     from vln_jax.model.tokenizer import Tokenizer
     from vln_jax.nav import env as nav
-    from vln_jax.train import checkpoint, loop, shard_data
+    from vln_jax.train import checkpoint, loop, mirror, shard_data
     from vln_jax.train import dagger as D
     from vln_jax.train.config import OptimConfig, default_lr, parse_class_weights
     from vln_jax.world import physics
@@ -149,7 +155,9 @@ def build(args: argparse.Namespace, dcfg, log=print):  # noqa: ANN001, ANN201
         weights = parse_class_weights(args.class_weights, "--class-weights", ncfg.num_actions)
     else:
         weights = loop.checkpoint_class_weights(args.init) if args.init else None
-    ocfg = OptimConfig(lr=lr, class_weights=weights)
+    mirror_p = args.mirror if args.mirror is not None else loop.checkpoint_mirror(args.init) if args.init else 0.0
+    ocfg = OptimConfig(lr=lr, class_weights=weights, mirror=mirror_p,
+                       mirror_token_pairs=mirror.token_pairs(tok.vocab) if mirror_p > 0 else ())
     if tok.vocab_size > ncfg.language.vocab_size:
         raise ValueError(f"{ds.vocab_path}: {tok.vocab_size} ids > navigator language.vocab_size="
                          f"{ncfg.language.vocab_size}")

@@ -7,7 +7,7 @@
         [--frames auto|memory|rerender] [--frame-memory-gib 32] [--t-buckets 1] \
         [--matmul-precision highest|tensorfloat32|default] [--memory none|short_long|topological|combined] \
         [--language-init minilm] [--t-bucket-edges 40,72,160] [--class-weights W,W,W[,W]] [--prev-action [all|stop]]
-        [--compile-only]
+        [--mirror P] [--compile-only]
 
 --data DIR: a native dataset (DIR/manifest.json, written by experiments.generate_dataset:
 frames re-rendered from the stored camera poses, tokens and vocab.txt from the dataset, depth
@@ -28,6 +28,11 @@ long-term bank is not used in training (it is built at evaluation: ``evaluate --
 --class-weights: per-action weights of the training loss (PyTorch's weighted-mean cross-entropy),
 one per action (forward, left, right[, stop]); validation loss and accuracy stay unweighted.
 Saved in the run's config (``optim.class_weights``); train_dagger --init takes them from there.
+
+--mirror P: feed each training episode left/right mirrored with probability P (frames flipped,
+turn labels swapped, "left" / "right" swapped in the instruction: ``vln_jax.train.mirror``), so
+left and right turns are equally common; 0 (default): off. Saved in the run's config
+(``optim.mirror``, with the swapped vocab ids); train_dagger --init takes it from there.
 
 --prev-action: the navigator is fed the action executed before each step, a learned embedding
 added to its recurrent state (``NavigatorConfig.prev_action``, saved in the checkpoint's config;
@@ -95,6 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--class-weights", default=None,
                     help="per-action loss weights, one per navigator action (forward,left,right[,stop]), "
                          "e.g. 1,1,1,10 to weigh the rare long-horizon Stop (default: unweighted)")
+    ap.add_argument("--mirror", type=float, default=0.0,
+                    help="probability in [0, 1] that a training episode is fed left/right mirrored "
+                         "(default 0: off)")
     ap.add_argument("--t-max", type=int, default=None, help="steps per episode (default: longest)")
     ap.add_argument("--t-buckets", type=int, default=1,
                     help="length buckets: each batch is drawn within one and padded to its edge, "
@@ -166,8 +174,12 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    ocfg = OptimConfig(lr=default_lr(args.preset, args.language_init) if args.lr is None else args.lr,
-                       class_weights=weights)
+    try:
+        ocfg = OptimConfig(lr=default_lr(args.preset, args.language_init) if args.lr is None else args.lr,
+                           class_weights=weights, mirror=args.mirror)
+    except ConfigError as e:
+        print(f"error: {e} (--mirror)" if "optim.mirror" in str(e) else f"error: {e}", file=sys.stderr)
+        return 2
     try:
         cfg = dataclasses.replace(preset(args.preset), compute_dtype=args.precision, num_actions=num_actions,
                                   memory=args.memory, prev_action=args.prev_action is not None,

@@ -195,6 +195,9 @@ def test_adopt_a_run_trained_elsewhere(tmp_path):
     weighted = steps_of([*argv, "--class-weights", "1,1,2"])["r2r.baseline.train"]
     assert A.adoption_mismatches(weighted, str(tmp_path / "cpu_base")) == [
         "optim.class_weights: None, the step wants [1.0, 1.0, 2.0]"]
+    # and the mirror augmentation (a run without the field counts as unmirrored)
+    mirrored = steps_of([*argv, "--mirror", "0.5"])["r2r.baseline.train"]
+    assert A.adoption_mismatches(mirrored, str(tmp_path / "cpu_base")) == ["optim.mirror: 0.0, the step wants 0.5"]
     # and the previous-action input (a run without the field counts as without it)
     fed = steps_of([*argv, "--prev-action"])["r2r.baseline.train"]
     assert fed.argv[-2:] == ("--prev-action", "--no-progress") and "--prev-action" not in base.argv
@@ -342,6 +345,12 @@ def test_table_shows_teacher_forced_accuracy_and_flags_collapse(tmp_path):
         json.dump({"navigator": {"prev_action": True, "prev_action_feed": "stop"}}, f)
     T.write_table([a], str(tmp_path / "t3"))
     assert "| + topological memory [previous Stop fed] |" in open(str(tmp_path / "t3" / "table.md")).read()
+    # a mirrored run too (session 45)
+    with open(os.path.join(a, "runs", "r2r.topological.tf", "config.json"), "w") as f:
+        json.dump({"optim": {"lr": 3e-4, "mirror": 0.5, "mirror_token_pairs": [[11, 12]]}}, f)
+    doc = T.write_table([a], str(tmp_path / "t4"))
+    assert {r["row"]: r["mirror"] for r in doc["rows"]} == {"baseline": 0.0, "dagger": 0.0, "topological": 0.5}
+    assert "| + topological memory [mirrored p=0.5] |" in open(str(tmp_path / "t4" / "table.md")).read()
 
 
 def test_a_collapsed_teacher_forced_step_stops_the_table(tmp_path):

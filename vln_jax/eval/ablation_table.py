@@ -95,13 +95,14 @@ def teacher_forced_val(confusion_path: str) -> dict[str, Any] | None:
 def training_settings(config_path: str) -> dict[str, Any]:
     """What a training run's label shows, from its ``config.json`` (one read): ``class_weights``
     (``optim.class_weights``; None when unweighted), ``prev_action`` (``navigator.prev_action``;
-    False when absent) and ``prev_action_feed`` ("all" when absent); all at their defaults when
-    the file is not there."""
+    False when absent), ``prev_action_feed`` ("all" when absent) and ``mirror``
+    (``optim.mirror``; 0 when absent); all at their defaults when the file is not there."""
     cfg = _load(config_path) if os.path.exists(config_path) else {}
     nav = cfg.get("navigator", {})
     return {"class_weights": cfg.get("optim", {}).get("class_weights"),
             "prev_action": bool(nav.get("prev_action", False)),
-            "prev_action_feed": nav.get("prev_action_feed", "all")}
+            "prev_action_feed": nav.get("prev_action_feed", "all"),
+            "mirror": float(cfg.get("optim", {}).get("mirror", 0.0))}
 
 
 def _recall_text(recall: dict[str, float]) -> str:
@@ -192,6 +193,8 @@ def task_tables(entries: dict[tuple[str, str], dict[str, Any]], task: str) -> li
             label += f" [loss weights {','.join(f'{w:g}' for w in e['class_weights'])}]"
         if e.get("prev_action"):
             label += " [previous Stop fed]" if e.get("prev_action_feed") == "stop" else " [previous action fed]"
+        if e.get("mirror"):
+            label += f" [mirrored p={e['mirror']:g}]"
         body.append([label, e["episodes"], *[o.get(k) for _, k in metrics], d_sr,
                      acc, tf.get("majority_accuracy"), _recall_text(tf.get("recall", {})),
                      *[e["cost"][k] for _, k in COST]])

@@ -84,6 +84,11 @@ class OptimConfig:
     # navigator action, e.g. (1, 1, 1, 10) to weigh the rare long-horizon Stop; None: unweighted.
     # Validation and the reported accuracies stay unweighted.
     class_weights: tuple[float, ...] | None = None
+    # probability that a training episode is fed left/right mirrored (``vln_jax.train.mirror``:
+    # frames flipped, turn labels swapped, and the instruction's ``mirror_token_pairs`` of vocab
+    # ids swapped, filled in from the run's vocab by the trainers); 0: off.
+    mirror: float = 0.0
+    mirror_token_pairs: tuple[tuple[int, int], ...] = ()
 
     def __post_init__(self) -> None:
         _check_float(self, "lr", 0.0, 10.0, lo_open=True)
@@ -106,6 +111,17 @@ class OptimConfig:
             object.__setattr__(self, "class_weights", tuple(self.class_weights))
         if self.class_weights is not None:
             check_class_weights(self.class_weights, "optim.class_weights")
+        _check_float(self, "mirror", 0.0, 1.0)
+        pairs = self.mirror_token_pairs
+        if isinstance(pairs, list):  # as read back from a JSON config
+            pairs = tuple(tuple(p) if isinstance(p, list) else p for p in pairs)
+            object.__setattr__(self, "mirror_token_pairs", pairs)
+        ok = isinstance(pairs, tuple) and all(
+            isinstance(p, tuple) and len(p) == 2 and all(isinstance(i, int) and not isinstance(i, bool) and i >= 0
+                                                         for i in p) for p in pairs)
+        if not ok or len({i for p in pairs for i in p}) != 2 * len(pairs):
+            raise ConfigError(f"optim.mirror_token_pairs={pairs!r}: must be pairs of distinct token ids >= 0, "
+                              f"no id in two pairs")
         if self.total_steps is not None:
             _check_int(self, "total_steps", 1, 10**9)
         if self.schedule == "warmup_cosine":

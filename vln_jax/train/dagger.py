@@ -136,7 +136,7 @@ from vln_jax.model.nn import decay_mask
 from vln_jax.nav import env as nav
 from vln_jax.nav import expert
 from vln_jax.sim_jit import sim_jit
-from vln_jax.train import checkpoint, optim
+from vln_jax.train import checkpoint, mirror, optim
 from vln_jax.train import data as data_mod
 from vln_jax.train.checkpoint import CheckpointError
 from vln_jax.train.config import OptimConfig, check_class_weights
@@ -600,7 +600,9 @@ _STAT_KEYS = ("loss", "accuracy", "n_valid", "grad_norm", "clip_scale", "lr", "u
 def train_on_batch(params, opt_state: optim.OptState, b: Mapping[str, jax.Array], key: jax.Array,
                    ncfg: NavigatorConfig, ocfg: OptimConfig):  # noqa: ANN001, ANN201
     """One teacher-forced step on a batch in :data:`TRAIN_KEYS` layout (jittable):
-    ``(params, opt_state, stats)``; the loop's step (dropout keys from ``key``)."""
+    ``(params, opt_state, stats)``; the loop's step (dropout keys from ``key``; episodes mirrored
+    with probability ``ocfg.mirror``, ``vln_jax.train.mirror``)."""
+    b = mirror.augment(b, jax.random.fold_in(key, mirror.KEY_STREAM), ocfg.mirror, ocfg.mirror_token_pairs)
 
     def loss_fn(p):  # noqa: ANN001, ANN202
         logits = _batch_logits(p, b, ncfg, key, deterministic=False)  # [B, T, A]
@@ -788,6 +790,8 @@ def _resumable_part(cfg: Mapping[str, Any]) -> dict[str, Any]:
         d["dagger"].setdefault("matmul_precision", None)
     if "optim" in d:  # the same (session 42: unweighted before the field existed)
         d["optim"].setdefault("class_weights", None)
+        d["optim"].setdefault("mirror", 0.0)  # session 45: no mirror augmentation before the field
+        d["optim"].setdefault("mirror_token_pairs", [])
     if isinstance(d.get("navigator"), dict):  # session 43: no previous-action input before the field
         d["navigator"].setdefault("prev_action", False)
         d["navigator"].setdefault("prev_action_feed", "all")  # session 44: every action before the field

@@ -81,7 +81,7 @@ from vln_jax.model.navigator import NavigatorConfig
 from vln_jax.model.nn import decay_mask
 from vln_jax.model.tokenizer import Tokenizer, train_vocab
 from vln_jax.precision import MATMUL_PRECISIONS, matmul_precision_scope  # noqa: F401 (re-exported)
-from vln_jax.train import checkpoint, optim, parallel
+from vln_jax.train import checkpoint, mirror, optim, parallel
 from vln_jax.train import data as data_mod
 from vln_jax.train.config import OptimConfig, check_class_weights
 from vln_jax.train.interrupt import StopOnSignal, TrainingStopped
@@ -115,6 +115,8 @@ def _batch_logits(params, b, cfg: NavigatorConfig, key, deterministic: bool):
 
 @functools.partial(jax.jit, static_argnames=("cfg", "ocfg"))
 def train_step(params, opt_state, b, key, cfg: NavigatorConfig, ocfg: OptimConfig):
+    b = mirror.augment(b, jax.random.fold_in(key, mirror.KEY_STREAM), ocfg.mirror, ocfg.mirror_token_pairs)
+
     def loss_fn(p):
         logits = _batch_logits(p, b, cfg, key, deterministic=False)
         out = masked_cross_entropy(logits, b["actions"], b["valid"], class_weight_array(ocfg.class_weights))
@@ -331,10 +333,10 @@ def check_checkpoint(saved: dict[str, Any], cfg: NavigatorConfig, vocab: dict[st
 # run settings a resumed run must share with the checkpoint's run (``iterations`` may grow)
 RESUME_KEYS: tuple[str, ...] = ("data_dir", "batch_size", "seed", "split", "val_fraction",
                                 "n_train", "n_val", "t_buckets", "t_max", "matmul_precision",
-                                "language_init", "class_weights")
+                                "language_init", "class_weights", "mirror")
 # the value a key had in checkpoints written before it was recorded
 RESUME_DEFAULTS: dict[str, Any] = {"t_buckets": 1, "matmul_precision": None, "language_init": None,
-                                   "class_weights": None}
+                                   "class_weights": None, "mirror": 0.0}
 # pretrained language encoders ``train(language_init=...)`` can start from
 LANGUAGE_INITS: tuple[str, ...] = ("minilm",)
 
@@ -380,8 +382,8 @@ def check_resume(saved: dict[str, Any], current: dict[str, Any], path: str) -> N
     no longer continue the same run. ``saved`` / ``current`` are the ``train`` sections."""
     old = {k: saved.get(k, RESUME_DEFAULTS.get(k)) for k in RESUME_KEYS
            if k in saved or k in RESUME_DEFAULTS}
-    diff = [f"{k}: checkpoint {v!r}, now {current.get(k)!r}"
-            for k, v in old.items() if v != current.get(k)]
+    now = {k: current.get(k, RESUME_DEFAULTS.get(k)) for k in old}
+    diff = [f"{k}: checkpoint {v!r}, now {now[k]!r}" for k, v in old.items() if v != now[k]]
     if diff:
         raise checkpoint.CheckpointError(
             f"{path}: cannot resume with other run settings ({'; '.join(diff)}); "
@@ -409,6 +411,12 @@ def checkpoint_class_weights(path: str) -> tuple[float, ...] | None:
     ``optim.class_weights``; None: unweighted, or a config from before the field existed)."""
     w = checkpoint.read_config(path).get("optim", {}).get("class_weights")
     return None if w is None else tuple(float(v) for v in w)
+
+
+def checkpoint_mirror(path: str) -> float:
+    """The mirror augmentation probability the checkpoint folder ``path`` was trained with (its
+    config's ``optim.mirror``; 0 for a config from before the field existed)."""
+    return float(checkpoint.read_config(path).get("optim", {}).get("mirror", 0.0))
 
 
 def run_vocab_path(path: str) -> str:
@@ -614,6 +622,8 @@ def train(
 
         multihost_utils.sync_global_devices("vln_jax vocab written")
     tok = Tokenizer.from_vocab(vocab_path)
+    if ocfg.mirror > 0:  # the instruction words a mirrored episode swaps, as ids of this vocab
+        ocfg = dataclasses.replace(ocfg, mirror_token_pairs=mirror.token_pairs(tok.vocab))
     if tok.vocab_size > cfg.language.vocab_size:
         raise ValueError(f"vocab {vocab_path} has {tok.vocab_size} ids > language.vocab_size="
                          f"{cfg.language.vocab_size} of the navigator config")
@@ -658,6 +668,7 @@ def train(
                   "t_buckets": t_buckets, "matmul_precision": matmul_precision,
                   # the loss weights (also in optim): a resume must train the same objective
                   "class_weights": None if ocfg.class_weights is None else list(ocfg.class_weights),
+                  "mirror": ocfg.mirror,  # the same for the mirror augmentation's probability
                   # what the steps ran at (the flag, else the process default; informational)
                   "matmul_precision_effective": matmul_precision or jax.config.jax_default_matmul_precision,
                   "bucket_edges": edges if groups is not None else [arrays.t_max],
