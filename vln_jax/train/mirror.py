@@ -13,10 +13,19 @@ collapsed onto one turn direction (Turn left recall 0; NOTES.md, session 44).
 - :func:`token_pairs` finds the vocab ids to swap ("left" <-> "right" as whole words).
 
 Navigator actions are (forward, left, right[, stop]): indices 1 and 2 swap, forward and Stop stay.
-Frames are flipped after preprocessing; the resize is symmetric under a flip, so it is the same as
-flipping the rendered frame. The mirrored world is exact for a camera on the robot's centre line
-(the Go2's head camera). The long-term memory bank of evaluation (built from unmirrored training
-frames) is not affected: training steps do not read it.
+
+How exact the mirror world is (tests/world/test_mirror_render.py, against the renderer): both Go2
+camera mounts are on the trunk's centre plane, and a house mirrored about the camera's vertical
+plane renders the flipped frame's **depth and semantic ids bit for bit**. **RGB is not**: the
+fixed sun (``world.render.SUN_DIR``) has a sideways component and the floor / wall patterns are
+anchored to world coordinates, so a flipped RGB frame is the mirrored house lit by a mirrored sun
+with mirrored patterns (20-24 levels of 255 on the side faces; exact with the sun mirrored and
+plain patterns): the augmentation also varies the lighting side. Frames are flipped after
+preprocessing; the bilinear resize commutes with the flip to float32 rounding at the small
+preset's 64 x 64 and to ~1e-4 at 224 x 224 (the scale rounded to float32). The Go2's trunk inertia
+has small off-diagonal terms, so its gait is not exactly mirror-symmetric either. The long-term
+memory bank of evaluation (built from unmirrored training frames) is not affected: training steps
+do not read it.
 """
 
 from __future__ import annotations
