@@ -210,3 +210,13 @@ def dot_precisions(jaxpr) -> dict[str, int]:  # noqa: ANN001
 
     visit(jaxpr.jaxpr if hasattr(jaxpr, "jaxpr") else jaxpr)
     return dict(counts)
+
+
+def assert_training_steps_get(steps, flag: str, value: str) -> None:  # noqa: ANN001
+    """Every ``.train`` / ``.dagger`` step of an ablation plan (``{name: Step}``) passes ``flag
+    value``; no other step (generation, evaluation) has ``flag``."""
+    for name, step in steps.items():
+        has = flag in step.argv
+        assert has == name.endswith((".train", ".dagger")), name
+        if has:
+            assert step.argv[step.argv.index(flag) + 1] == value, (name, step.argv)

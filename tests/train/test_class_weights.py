@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import pytest
 
 from experiments import ablation as A
+from tests.helpers import assert_training_steps_get
 from vln_jax.config import ConfigError
 from vln_jax.model import navigator
 from vln_jax.train import dagger as D
@@ -109,11 +110,7 @@ def test_runners_refuse_bad_weights_before_any_work(tmp_path, capsys):
 def test_ablation_passes_the_weights_to_its_training_steps_only(tmp_path):
     st = {s.name: s for s in A.plan(A.parse(["--out", str(tmp_path), "--tasks", "long_horizon", "--rows",
                                              "dagger,topological", "--class-weights", "1,1,1,10"]))}
-    for name, step in st.items():
-        has = "--class-weights" in step.argv
-        assert has == name.endswith((".train", ".dagger")), name
-        if has:
-            assert step.argv[step.argv.index("--class-weights") + 1] == "1,1,1,10"
+    assert_training_steps_get(st, "--class-weights", "1,1,1,10")
     for argv, msg in [(["--tasks", "r2r,long_horizon", "--class-weights", "1,1,1,10"], "run the tasks separately"),
                       (["--tasks", "r2r", "--class-weights", "1,1,1,10"], "must be 3 finite numbers")]:
         with pytest.raises(SystemExit, match=msg):

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from experiments import ablation as A
+from tests.helpers import assert_training_steps_get
 from vln_jax.config import ConfigError
 from vln_jax.model import navigator
 from vln_jax.train import dagger as D
@@ -216,10 +217,6 @@ def test_resumes_keep_the_probability_and_old_runs_count_as_unmirrored():
 def test_ablation_passes_it_to_the_training_steps_and_checks_adopted_runs(tmp_path):
     st = {s.name: s for s in A.plan(A.parse(["--out", str(tmp_path), "--tasks", "long_horizon", "--rows",
                                              "baseline,combined", "--mirror", "0.5"]))}
-    for name, step in st.items():
-        has = "--mirror" in step.argv
-        assert has == name.endswith((".train", ".dagger")), name
-        if has:
-            assert step.argv[step.argv.index("--mirror") + 1] == "0.5"
+    assert_training_steps_get(st, "--mirror", "0.5")
     plain = A.plan(A.parse(["--out", str(tmp_path), "--tasks", "long_horizon", "--rows", "baseline"]))
     assert not any("--mirror" in s.argv for s in plain)
