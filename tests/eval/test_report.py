@@ -43,6 +43,7 @@ def test_long_horizon_row_hand_computed():
     assert r["action_counts"] == {"stop": 2, "move forward": 4, "turn left": 0, "turn right": 0}
     assert s["action_share"] == pytest.approx({"stop": 1 / 3, "move forward": 2 / 3, "turn left": 0.0,
                                                "turn right": 0.0})
+    assert r["turn_pairs"] == {"turn_after_turn": 0, "reversed": 0} and s["turn_reversal_share"] is None
 
 
 def test_action_shares_show_an_agent_spinning_in_place():
@@ -56,6 +57,20 @@ def test_action_shares_show_an_agent_spinning_in_place():
     assert R.action_shares([{"action_counts": R.action_counts([])}])["stop"] == 0.0
     with pytest.raises(ValueError, match=r"actions: ids must be in \[0, 3\], got 0..4"):
         R.action_counts([0, 4])
+
+
+def test_turn_pairs_tell_a_sweep_from_a_dither():
+    """Env ids (stop 0, forward 1, left 2, right 3): a sweep (left, left, left) reverses nothing, a
+    dither (left, right, left, right) reverses every turn after a turn; a forward move between two
+    opposite turns is no reversal; the share is over all rows' pairs."""
+    sweep = {"turn_pairs": R.turn_pairs([2, 2, 2, 1])}
+    dither = {"turn_pairs": R.turn_pairs([2, 3, 2, 3])}
+    assert sweep["turn_pairs"] == {"turn_after_turn": 2, "reversed": 0}
+    assert dither["turn_pairs"] == {"turn_after_turn": 3, "reversed": 3}
+    assert R.turn_pairs([2, 1, 3, 0, 2]) == {"turn_after_turn": 0, "reversed": 0}
+    assert R.turn_pairs([]) == {"turn_after_turn": 0, "reversed": 0}
+    assert R.turn_reversal_share([sweep, dither]) == pytest.approx(3 / 5)
+    assert R.turn_reversal_share([{"turn_pairs": R.turn_pairs([1, 1])}]) is None
 
 
 def test_unreached_subtasks_are_failures_with_tar_zero():
@@ -79,6 +94,7 @@ def test_r2r_rows_summary_breakdown_and_markdown(tmp_path):
     assert rows[1]["progress"] == pytest.approx(0.25) and rows[1]["fell"] == 1.0
     s = R.summarize(rows, long_horizon=False, d_s=1.0)
     assert s["overall"]["success"] == 0.5 and s["overall"]["episodes"] == 2
+    assert rows[0]["turn_pairs"] == {"turn_after_turn": 0, "reversed": 0} and s["overall"]["turn_reversal_share"] is None
     assert s["overall"]["action_share"]["move forward"] == 1.0 and s["by_mount"]["mast"]["action_share"]["stop"] == 0.0
     assert s["by_mount"]["head"]["success"] == 1.0 and s["by_mount"]["mast"]["ne"] == 4.0
     assert R.finite(s) and not R.finite({"a": [1.0, math.nan]})

@@ -15,7 +15,10 @@ subtask index after every decision):
   ``metrics.long_horizon_metrics`` (SR, ISR, CSR, CGT, TAR exactly as defined there).
 - Both: ``action_counts`` (how often the agent took each action, :func:`action_counts`); the
   summaries give the shares over all decisions (``action_share``), so an agent that spins in
-  place (turns, no forward moves, never a Stop) shows at a glance.
+  place (turns, no forward moves, never a Stop) shows at a glance; ``turn_pairs`` (a turn right
+  after a turn, and how many of those reversed it, :func:`turn_pairs`), summed into
+  ``turn_reversal_share``: ~0 for an agent that sweeps one way, ~1 for one that dithers left /
+  right in place (session 45's mirrored pilot).
 
 :func:`summarize` gives the overall numbers and breakdowns by camera mount and (long-horizon)
 by task length (2 / 3 / 4 subtasks); :func:`write_markdown` the table; :func:`save_path_map`,
@@ -34,7 +37,7 @@ import jax
 import numpy as np
 
 from vln_jax.nav import metrics as M
-from vln_jax.nav.expert import ACTION_NAMES
+from vln_jax.nav.expert import ACTION_NAMES, LEFT, RIGHT
 from vln_jax.sim_jit import sim_jit
 
 R2R_KEYS = ("success", "oracle_success", "ne", "spl", "progress", "path_length", "d0", "fell", "collisions",
@@ -54,6 +57,22 @@ def action_counts(actions: Any) -> dict[str, int]:
     return dict(zip(ACTION_NAMES, map(int, np.bincount(a, minlength=len(ACTION_NAMES)))))
 
 
+def turn_pairs(actions: Any) -> dict[str, int]:
+    """Of one episode's decisions ``actions`` [T] (env ids), ``{"turn_after_turn": turns made
+    right after a turn, "reversed": those that turned the other way}``."""
+    a = np.asarray(actions, np.int64).ravel()
+    turn = (a == LEFT) | (a == RIGHT)  # [T]
+    both = turn[1:] & turn[:-1]  # [T-1]
+    return {"turn_after_turn": int(both.sum()), "reversed": int((both & (a[1:] != a[:-1])).sum())}
+
+
+def turn_reversal_share(rows: Sequence[dict]) -> float | None:
+    """Over ``rows`` (each with ``turn_pairs``): the share of turns-after-a-turn that reversed it
+    (None when no turn followed a turn)."""
+    n = sum(r["turn_pairs"]["turn_after_turn"] for r in rows)
+    return sum(r["turn_pairs"]["reversed"] for r in rows) / n if n else None
+
+
 def action_shares(rows: Sequence[dict]) -> dict[str, float]:
     """Each action's share of all decisions of ``rows`` (each with ``action_counts``)."""
     total = {n: sum(r["action_counts"][n] for r in rows) for n in ACTION_NAMES}
@@ -65,7 +84,8 @@ def r2r_row(res: dict[str, Any], d_s: float) -> dict[str, Any]:
     """Metrics of one R2R-style episode (``res``: one ``episode_results`` dict)."""
     m = M.episode_metrics(res["dist"], res["xy"], res["valid"], res["gt_length"], d_s)
     m.update(fell=float(res["fell"]), collisions=float(res["collisions"]), decisions=float(len(res["actions"])))
-    return {**{k: m[k] for k in R2R_KEYS}, "action_counts": action_counts(res["actions"])}
+    return {**{k: m[k] for k in R2R_KEYS}, "action_counts": action_counts(res["actions"]),
+            "turn_pairs": turn_pairs(res["actions"])}
 
 
 def lh_row(res: dict[str, Any], subtask: np.ndarray, gt_steps: np.ndarray, d_s: float) -> dict[str, Any]:
@@ -96,7 +116,8 @@ def lh_row(res: dict[str, Any], subtask: np.ndarray, gt_steps: np.ndarray, d_s: 
     return {"success": float(all(succ)), "subtask_success": succ, "subtask_ne": ne, "subtask_gt": gt,
             "gt_steps": [float(g) for g in gt_steps[:n]], "subtask_tar": tars, "n_subtasks": n,
             "path_length": length, "fell": float(res["fell"]), "collisions": float(res["collisions"]),
-            "decisions": float(len(res["actions"])), "action_counts": action_counts(res["actions"])}
+            "decisions": float(len(res["actions"])), "action_counts": action_counts(res["actions"]),
+            "turn_pairs": turn_pairs(res["actions"])}
 
 
 def _mean(rows: Sequence[dict], key: str) -> float:
@@ -104,7 +125,8 @@ def _mean(rows: Sequence[dict], key: str) -> float:
 
 
 def r2r_summary(rows: Sequence[dict]) -> dict[str, Any]:
-    return {**M.aggregate([{k: r[k] for k in R2R_KEYS} for r in rows]), "action_share": action_shares(rows)}
+    return {**M.aggregate([{k: r[k] for k in R2R_KEYS} for r in rows]), "action_share": action_shares(rows),
+            "turn_reversal_share": turn_reversal_share(rows)}
 
 
 def lh_summary(rows: Sequence[dict], d_s: float) -> dict[str, Any]:
@@ -116,6 +138,7 @@ def lh_summary(rows: Sequence[dict], d_s: float) -> dict[str, Any]:
     out["ne"] = float(np.mean(reached)) if reached else None  # mean final NE of the subtasks reached
     out["episodes"] = len(rows)
     out["action_share"] = action_shares(rows)
+    out["turn_reversal_share"] = turn_reversal_share(rows)
     return out
 
 
