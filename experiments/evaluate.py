@@ -1,6 +1,6 @@
 """Closed-loop evaluation of a navigator checkpoint or a baseline on a native dataset.
 
-    python -m experiments.evaluate (--checkpoint PATH | --agent random|forward|oracle)
+    python -m experiments.evaluate (--checkpoint PATH | --agent random|forward|oracle|stop)
         --data DIR --split seen|unseen|long_horizon [--episodes N] [--batch B] [--out DIR]
         [--videos K] [--maps M] [--mount head|mast|head,mast] [--policy auto|standing|PATH]
         [--vocab vocab.txt] [--seed S] [--matmul-precision highest|tensorfloat32|default] [--no-progress]
@@ -40,7 +40,9 @@ def parse(argv: list[str]):  # noqa: ANN201
                                  formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
     who = ap.add_mutually_exclusive_group(required=True)
     who.add_argument("--checkpoint", help="navigator checkpoint folder or run folder")
-    who.add_argument("--agent", choices=("random", "forward", "oracle"), help="a baseline (no checkpoint)")
+    who.add_argument("--agent", choices=("random", "forward", "oracle", "stop"),
+                     help="a baseline (no checkpoint); stop: Stop at every decision, long-horizon only "
+                          "(the stand-still floor of ISR / CSR / CGT)")
     ap.add_argument("--data", required=True, help="native dataset folder of evaluation episodes")
     ap.add_argument("--split", required=True, choices=("seen", "unseen", "long_horizon"))
     ap.add_argument("--episodes", type=int, default=1000, help="the first N episodes of the dataset")

@@ -112,6 +112,9 @@ def test_bad_input_fails_before_any_work(data, tmp_path, capsys):
     # long-horizon split on an R2R dataset
     rc, err = run(["--agent", "oracle", "--split", "long_horizon", *base], capsys)
     assert rc == 2 and "long_horizon" in err and "R2R" in err, err
+    # the Stop baseline on R2R episodes (3 actions, no Stop)
+    rc, err = run(["--agent", "stop", "--split", "unseen", *base], capsys)
+    assert rc == 2 and "--agent stop: only long-horizon tasks" in err, err
     # an empty split: a dataset folder whose manifest lists no episode
     empty = str(tmp_path / "empty")
     os.makedirs(empty)

@@ -52,3 +52,20 @@ def test_long_horizon_needs_a_four_action_checkpoint(data, tmp_path, capsys):
     assert rc == 2 and "num_actions=3" in err and "4-action" in err, err
     rc, _ = run(["--agent", "oracle", "--data", data, "--split", "unseen", "--out", str(tmp_path / "x")])
     assert rc == 2 and not os.path.exists(tmp_path / "x")
+
+
+def test_stop_baseline_is_the_stand_still_floor(data, tmp_path):
+    """``--agent stop`` Stops at every decision: each subtask ends where the robot stands, so an
+    episode takes exactly its number of subtasks in decisions, and with this dataset's 10-m
+    success distance (every goal within it of the start) each of those Stops succeeds."""
+    out = str(tmp_path / "stop")
+    rc, _ = run(["--agent", "stop", "--data", data, "--split", "long_horizon", "--episodes", "3", "--batch", "3",
+                 "--out", out, "--videos", "0", "--maps", "0"])
+    assert rc == 0
+    res = json.load(open(os.path.join(out, "results.json")))
+    assert res["agent"] == "stop"
+    for r in res["per_episode"]:
+        assert r["action_counts"] == {"stop": r["n_subtasks"], "move forward": 0, "turn left": 0, "turn right": 0}, r
+        assert r["decisions"] == r["n_subtasks"] and r["path_length"] < 0.05, r
+    o = res["summary"]["overall"]
+    assert o["sr"] == o["isr"] == 1.0 and o["action_share"]["stop"] == 1.0

@@ -118,6 +118,17 @@ def forward_agent() -> Agent:
     return Agent("forward", lambda params, ep: (), act, looks=False)
 
 
+def stop_agent() -> Agent:
+    """Always Stop (long-horizon only): the stand-still floor of the long-horizon metrics. It ends
+    each subtask where it stands, so it succeeds exactly on the subtasks whose goal is within the
+    success distance of the start (later subtasks start where the robot stood)."""
+
+    def act(params, carry, state, key):  # noqa: ANN001, ANN202
+        return carry, jax.nn.one_hot(expert.STOP, NUM_ENV_ACTIONS), _no_attention(((1, 1, 1), (1, 1, 2)))
+
+    return Agent("stop", lambda params, ep: (), act, looks=False)
+
+
 def oracle_agent(cfg: nav.NavConfig, ecfg: expert.ExpertConfig | None = None) -> Agent:
     """The PD expert re-planning from the current pose on the current subtask's field."""
     ecfg = ecfg or expert.ExpertConfig()  # the same expert that generated the dataset
@@ -134,18 +145,19 @@ def oracle_agent(cfg: nav.NavConfig, ecfg: expert.ExpertConfig | None = None) ->
     return Agent("oracle", init, act, looks=False)
 
 
-BASELINES = ("random", "forward", "oracle")  # baseline_agent's params: the index of one
+BASELINES = ("random", "forward", "oracle", "stop")  # baseline_agent's params: the index of one
 
 
 def baseline_agent(cfg: nav.NavConfig, ecfg: expert.ExpertConfig | None = None) -> Agent:
-    """The three baselines in one agent, the one that acts chosen at run time by ``params``
+    """The baselines in one agent, the one that acts chosen at run time by ``params``
     (an int32 index into :data:`BASELINES`, not batched), so every baseline runs one compiled
     rollout (``lax.switch`` on an unbatched index stays a conditional under vmap: only the
     chosen baseline is computed). Each branch is the corresponding single agent's ``act``."""
-    rnd, fwd, orc = random_agent(cfg.long_horizon), forward_agent(), oracle_agent(cfg, ecfg)
+    rnd, fwd, orc, stp = random_agent(cfg.long_horizon), forward_agent(), oracle_agent(cfg, ecfg), stop_agent()
     branches = (lambda free, s, k: rnd.act(None, (), s, k)[1],  # BASELINES order
                 lambda free, s, k: fwd.act(None, (), s, k)[1],
-                lambda free, s, k: orc.act(None, free, s, k)[1])
+                lambda free, s, k: orc.act(None, free, s, k)[1],
+                lambda free, s, k: stp.act(None, (), s, k)[1])
 
     def init(params, ep):  # noqa: ANN001, ANN202
         return ep.free  # the oracle's carry; the others ignore it

@@ -52,7 +52,7 @@ from vln_jax.sim_jit import sim_jit
 from vln_jax.world import camera
 from vln_jax.world.scene_arrays import index as index_scene
 
-AGENTS = ("navigator", "random", "forward", "oracle")
+AGENTS = ("navigator", "random", "forward", "oracle", "stop")  # stop: long-horizon only (the stand-still floor)
 SPLITS = ("seen", "unseen", "long_horizon")
 DEFAULT_POLICY = "data/policies/go2_joystick/policy.npz"
 # the policies --policy auto chooses among by the dataset's policy_sha256 (the shipped one and the
@@ -113,7 +113,7 @@ class EvalConfig:
             raise ConfigError("eval.data: the dataset folder of evaluation episodes is required (--data DIR)")
         if self.agent == "navigator" and not self.checkpoint:
             raise ConfigError("eval.checkpoint: the navigator agent needs --checkpoint PATH "
-                              "(or pass --agent random|forward|oracle)")
+                              "(or pass --agent random|forward|oracle|stop)")
         if self.agent != "navigator" and self.checkpoint:
             raise ConfigError(f"eval.checkpoint={self.checkpoint!r}: only the navigator agent takes a checkpoint "
                               f"(agent={self.agent!r})")
@@ -364,6 +364,9 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
     if ecfg.split == "long_horizon" and not lh:
         raise EvalError(f"--split long_horizon: the dataset {ecfg.data} holds R2R-style episodes (task.task="
                         f"{dcfg.task.task!r}); generate one with --task long_horizon, or use --split seen|unseen")
+    if ecfg.agent == "stop" and not lh:
+        raise EvalError("--agent stop: only long-horizon tasks have a Stop action (the stand-still floor of "
+                        "ISR / CSR / CGT); use --split long_horizon on a long-horizon dataset")
     if ecfg.split != "long_horizon" and lh:
         raise EvalError(f"--split {ecfg.split}: the dataset {ecfg.data} holds long-horizon tasks; use --split "
                         f"long_horizon (or an R2R-style dataset)")
