@@ -435,6 +435,8 @@ def evaluate(ecfg: EvalConfig, log: Callable[[str], None] = print, progress: boo
     d_s = float(nav_cfg.success_distance)
     mounts = ecfg.mounts or (nav_cfg.camera.mount,)
     n_dec = cl.num_decisions(nav_cfg) + (nav.MAX_SUBTASKS if lh else 0)
+    if ecfg.agent == "stop":  # each decision ends a subtask: done after at most MAX_SUBTASKS of them
+        n_dec = nav.MAX_SUBTASKS
     lap("setup")  # checks, episode loading, policy
     # ---- agent, tokens --------------------------------------------------------------------
     params, tok = None, None
