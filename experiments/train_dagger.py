@@ -126,7 +126,7 @@ def build(args: argparse.Namespace, dcfg, log=print):  # noqa: ANN001, ANN201
     from vln_jax.model import navigator
     from vln_jax.model.tokenizer import Tokenizer
     from vln_jax.nav import env as nav
-    from vln_jax.train import checkpoint, loop, mirror, shard_data
+    from vln_jax.train import checkpoint, loop, shard_data
     from vln_jax.train import dagger as D
     from vln_jax.train.config import OptimConfig, default_lr, parse_class_weights
     from vln_jax.world import physics
@@ -156,8 +156,7 @@ def build(args: argparse.Namespace, dcfg, log=print):  # noqa: ANN001, ANN201
     else:
         weights = loop.checkpoint_class_weights(args.init) if args.init else None
     mirror_p = args.mirror if args.mirror is not None else loop.checkpoint_mirror(args.init) if args.init else 0.0
-    ocfg = OptimConfig(lr=lr, class_weights=weights, mirror=mirror_p,
-                       mirror_token_pairs=mirror.token_pairs(tok.vocab) if mirror_p > 0 else ())
+    ocfg = OptimConfig(lr=lr, class_weights=weights, mirror=mirror_p)  # D.train adds the vocab's mirrored ids
     if tok.vocab_size > ncfg.language.vocab_size:
         raise ValueError(f"{ds.vocab_path}: {tok.vocab_size} ids > navigator language.vocab_size="
                          f"{ncfg.language.vocab_size}")

@@ -36,6 +36,13 @@ def _batch(b: int = 3, t: int = 4, seed: int = 0) -> dict[str, np.ndarray]:
             "valid": np.ones((b, t), bool)}
 
 
+def test_turn_indices_are_the_navigators():
+    from vln_jax.eval.closed_loop import NAVIGATOR_TO_ENV
+    from vln_jax.nav import expert
+
+    assert NAVIGATOR_TO_ENV[mirror.LEFT] == expert.LEFT and NAVIGATOR_TO_ENV[mirror.RIGHT] == expert.RIGHT
+
+
 def test_mirrored_episodes_flip_frames_and_swap_turns_and_words():
     b = _batch()
     b["actions"][0] = [FWD, LEFT, RIGHT, STOP]

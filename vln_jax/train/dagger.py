@@ -133,6 +133,7 @@ from vln_jax.eval.closed_loop import EpisodeInputs
 from vln_jax.model import navigator
 from vln_jax.model.navigator import NavigatorConfig
 from vln_jax.model.nn import decay_mask
+from vln_jax.model.tokenizer import Tokenizer
 from vln_jax.nav import env as nav
 from vln_jax.nav import expert
 from vln_jax.sim_jit import sim_jit
@@ -945,6 +946,8 @@ def train(
                          f"expert data as supervised=<EpisodeArrays> (shard_data.encode_native)")
     if ocfg.class_weights is not None:  # one weight per navigator action
         check_class_weights(ocfg.class_weights, "optim.class_weights", ncfg.num_actions)
+    if ocfg.mirror > 0 and vocab is not None:  # the instruction words a mirrored episode swaps (as loop.train)
+        ocfg = dataclasses.replace(ocfg, mirror_token_pairs=mirror.token_pairs(Tokenizer.from_vocab(vocab).vocab))
     ckpt_dir = os.path.join(out_dir, "checkpoints")
     log_path = os.path.join(out_dir, LOG_FILE)
     ecfg = ecfg or expert.ExpertConfig()

@@ -38,7 +38,9 @@ import jax.numpy as jnp
 
 from vln_jax.config import ConfigError
 
-LEFT, RIGHT = 1, 2  # navigator action indices (forward, left, right[, stop])
+# navigator action indices (forward, left, right[, stop]; eval.closed_loop.NAVIGATOR_TO_ENV, not
+# imported: it would load the simulator into every training module; test_mirror checks they agree)
+LEFT, RIGHT = 1, 2
 KEY_STREAM = 0x6D6972  # fold_in of a train step's key that draws its flips (its dropout keys are unchanged)
 MIRROR_WORDS: tuple[tuple[str, str], ...] = (("left", "right"),)  # whole-word vocab entries swapped
 
