@@ -25,8 +25,21 @@ def manifest(path: str) -> dict:
         return json.load(f)
 
 
+def fake_lh_sets(root) -> str:
+    """A folder laid out as ``LH_SETS`` (``<set>.tgz`` holding ``<set>/manifest.json``): the
+    unpacking is checked here, not the sets (the committed ones are real datasets)."""
+    root.mkdir()
+    for name, episodes in (("train_869", 869), ("eval_1000", 1000)):
+        d = root / "src" / name
+        d.mkdir(parents=True)
+        (d / "manifest.json").write_text(json.dumps({"complete": True, "episodes": episodes}))
+        with tarfile.open(root / f"{name}.tgz", "w:gz") as t:
+            t.add(d, arcname=name)
+    return str(root)
+
+
 def test_committed_sets_unpack_complete(tmp_path):
-    p = run_script(tmp_path, "baseline", TASKS="r2r,long_horizon")
+    p = run_script(tmp_path, "baseline", TASKS="r2r,long_horizon", LH_SETS=fake_lh_sets(tmp_path / "lh_sets"))
     assert p.returncode == 0, p.stderr
     assert "ablation rc=0" in p.stdout, p.stdout
     work = tmp_path / "work"
@@ -43,6 +56,16 @@ def test_committed_sets_unpack_complete(tmp_path):
     assert not (tmp_path / "OUT" / "lh_data.tgz").exists()
     with tarfile.open(tmp_path / "OUT" / "abl.tgz") as t:
         assert "run/ablation.log" in t.getnames(), t.getnames()
+
+
+def test_long_horizon_sets_not_committed_are_generated(tmp_path):
+    """An LH_SETS folder without the tarballs (the goal-gap sets before their first GPU call):
+    nothing is unpacked and the gen steps write the sets into WORK, to come back as lh_data.tgz."""
+    (tmp_path / "none").mkdir()
+    p = run_script(tmp_path, "baseline", TASKS="long_horizon", LH_SETS=str(tmp_path / "none"))
+    assert p.returncode == 0 and "ablation rc=0" in p.stdout, p.stdout + p.stderr
+    assert not (tmp_path / "work" / "long_horizon_train").exists()
+    assert f"--out {tmp_path / 'work' / 'long_horizon_train'}" in p.stdout
 
 
 def test_resume_puts_back_markers_and_dagger_runs(tmp_path):
@@ -107,7 +130,7 @@ def test_rows_at_once_each_in_its_own_pipeline_and_folders(tmp_path):
     OUT/<row>/ holding only that row's steps; bad ROWS are refused before anything starts."""
     script = os.path.join(ROOT, "tools", "gpu_ablation_rows.sh")
     e = dict(os.environ, DRY="1", ADOPT="", TASKS="long_horizon", BASE=str(tmp_path / "rows"), POLL_S="1",
-             SITE=str(tmp_path / "no_site"), CACHE=str(tmp_path / "no_cache"),
+             SITE=str(tmp_path / "no_site"), CACHE=str(tmp_path / "no_cache"), LH_SETS=fake_lh_sets(tmp_path / "lh_sets"),
              PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
     e.pop("MEM_FRACTION", None)
     (tmp_path / "resume" / "topological" / "lh" / "steps").mkdir(parents=True)  # an earlier call's tarball
@@ -134,3 +157,40 @@ def test_rows_at_once_each_in_its_own_pipeline_and_folders(tmp_path):
         bad = subprocess.run(["bash", script, str(tmp_path / "OUT2"), rows], env=e, capture_output=True, text=True)
         assert bad.returncode == 2 and msg in bad.stdout, bad.stdout
         assert not (tmp_path / "OUT2").exists()
+
+
+def test_lh_sets_script_runs_the_ablations_gen_steps(tmp_path):
+    """tools/gpu_lh_sets.sh generates the two long-horizon sets with the ablation's own gen-step
+    argv (only --out differs), so rows that get them through SETS find them complete."""
+    py = os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"]
+    p = subprocess.run(["bash", os.path.join(ROOT, "tools", "gpu_lh_sets.sh"), str(tmp_path / "sets"), str(tmp_path / "OUT")],
+                       cwd=ROOT, env=dict(os.environ, DRY="1", PATH=py), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stdout + p.stderr
+    mine = [line.replace(str(tmp_path / "sets"), "DIR") for line in p.stdout.splitlines()]
+    e = dict(os.environ, DRY="1", ADOPT="", TASKS="long_horizon", WORK=str(tmp_path / "work"), RUN=str(tmp_path / "run"),
+             LH_SETS=str(tmp_path / "none"), PATH=py)
+    abl = subprocess.run(["bash", SCRIPT, str(tmp_path / "OUT2"), "baseline", "120"], cwd=ROOT, env=e,
+                         capture_output=True, text=True, timeout=300)
+    gen = [line.split(" ", 1)[1].replace(str(tmp_path / "work"), "DIR") for line in abl.stdout.splitlines()
+           if line.startswith("long_horizon.gen_")]
+    assert len(gen) == 2 and sorted(mine) == sorted(gen), (mine, gen)
+
+
+def test_rows_share_the_sets_given_as_sets(tmp_path):
+    """SETS=DIR links DIR's sets into every row's WORK (its gen steps find them there), and a
+    linked set does not come back in the row's lh_data.tgz."""
+    sets = tmp_path / "sets"
+    for name, episodes in (("long_horizon_train", 869), ("long_horizon_eval", 1000)):
+        (sets / name).mkdir(parents=True)
+        (sets / name / "manifest.json").write_text(json.dumps({"complete": True, "episodes": episodes}))
+    e = dict(os.environ, DRY="1", ADOPT="", TASKS="long_horizon", BASE=str(tmp_path / "rows"), POLL_S="1",
+             SITE=str(tmp_path / "no_site"), CACHE=str(tmp_path / "no_cache"), LH_SETS=str(tmp_path / "none"),
+             SETS=str(sets), PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
+    p = subprocess.run(["bash", os.path.join(ROOT, "tools", "gpu_ablation_rows.sh"), str(tmp_path / "OUT"),
+                        "baseline,combined", "120"], cwd=tmp_path, env=e, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stdout + p.stderr
+    for row in ("baseline", "combined"):
+        work = tmp_path / "rows" / row / "work"
+        assert os.path.realpath(work / "long_horizon_train") == str(sets / "long_horizon_train")
+        assert manifest(str(work / "long_horizon_eval"))["episodes"] == 1000
+        assert os.listdir(tmp_path / "OUT" / row) == ["abl.tgz"], "linked sets are not packed again"

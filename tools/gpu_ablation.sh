@@ -10,7 +10,9 @@
 # below], EXTRA [more ablation flags, word-split, e.g. "--dagger-rollout-batch 256
 # --dagger-train-steps 24"], TASKS [r2r;
 # "long_horizon" or "r2r,long_horizon": the long-horizon sets are generated here (seeds 0 / 1, as
-# the r2r ones were) and come back as OUT/lh_data.tgz, to commit as data/repro/lh869/<set>.tgz].
+# the r2r ones were) and come back as OUT/lh_data.tgz, to commit as $LH_SETS/<set>.tgz], LH_SETS
+# [data/repro/lh869g: the sets drawn with task.goal_gap = 3 m, session 46; data/repro/lh869, the
+# sets of sessions 35-45 drawn without it, is in git at e5d5409].
 # The table, eval reports, step markers and logs stay in RUN (a later call on the warm machine
 # resumes there) and are tarred to OUT/abl.tgz after the timeout, so a cut run still returns what
 # it finished ($OUT returns only a few files; the tarball is one).
@@ -21,8 +23,8 @@
 # waiting on an evaluation; in session 35 a DAgger step stopping on SIGTERM (finish the phase,
 # ~25 s, then write a checkpoint with its 2.5 GiB buffer) was killed at KILL_S = 20 before its
 # checkpoint landed, so KILL_S is 60 and the ablation checkpoints DAgger every 3 iterations.
-# The long-horizon sets are committed as data/repro/lh869/train_869.tgz (generated in session 35)
-# and eval_1000.tgz (session 36) and unpacked into WORK (their gen steps then find them complete).
+# The long-horizon sets, once committed as $LH_SETS/train_869.tgz and eval_1000.tgz, are unpacked
+# into WORK (their gen steps then find them complete).
 # The carry is capped at 64 MiB: move .whl/mujoco_studio-*.whl and .whl/pyopengl-*.whl aside for
 # the call (nothing run here imports them; NOTES.md, session 33) and carry at most two abl_rows
 # rows (4.3 MB each; tracked files 39.3 MB + wheels 18.9 MB in session 36).
@@ -69,9 +71,10 @@ case ",$TASKS," in *,r2r,*)
   unpack_set data/repro/r869 train_869 r2r_train
   unpack_set data/repro/r869 unseen_1000 r2r_eval ;;
 esac
+LH_SETS=${LH_SETS:-data/repro/lh869g}
 case ",$TASKS," in *,long_horizon,*)
-  unpack_set data/repro/lh869 train_869 long_horizon_train
-  unpack_set data/repro/lh869 eval_1000 long_horizon_eval ;;
+  unpack_set "$LH_SETS" train_869 long_horizon_train
+  unpack_set "$LH_SETS" eval_1000 long_horizon_eval ;;
 esac
 abl=(python -m experiments.ablation --out "$RUN" --work "$WORK" --tasks "$TASKS"
   --rows "$ROWS" --preset small --world paper --train-episodes 869
@@ -119,8 +122,8 @@ done
 tar czf "$OUT/abl.tgz" -C "$(dirname "$RUN")" "$(basename "$RUN")" \
   $( [ -d "$DAG" ] && echo "-C $(dirname "$DAG") $(basename "$DAG")") \
   $( [ -d "$TFC" ] && echo "-C $(dirname "$TFC") $(basename "$TFC")")
-# the generated long-horizon sets not committed yet (train_869 / eval_1000 in data/repro/lh869)
-LH=$( [ -f data/repro/lh869/train_869.tgz ] || echo long_horizon_train; [ -f data/repro/lh869/eval_1000.tgz ] || echo long_horizon_eval)
-[ -n "$LH" ] && LH=$(cd "$WORK" && ls -d $LH 2>/dev/null)  # (ls -d with no names would list ".")
+# the generated long-horizon sets not committed yet (train_869 / eval_1000 in $LH_SETS)
+LH=$( [ -f "$LH_SETS/train_869.tgz" ] || echo long_horizon_train; [ -f "$LH_SETS/eval_1000.tgz" ] || echo long_horizon_eval)
+[ -n "$LH" ] && LH=$(cd "$WORK" && for d in $LH; do [ -d "$d" ] && [ ! -L "$d" ] && echo "$d"; done)  # (linked: SETS of gpu_ablation_rows.sh)
 [ -n "$LH" ] && tar czf "$OUT/lh_data.tgz" -C "$WORK" $LH && ls -la "$OUT/lh_data.tgz"
 tail -30 "$RUN/ablation.log"

@@ -16,6 +16,10 @@
 # Host memory: a long-horizon teacher-forced training holds its rendered frames, ~25 GiB of the
 # machine's 128 GiB (session 42: "76,909 fed observations, 25.16 GiB held"); with four at once the
 # kernel killed one (rc -9), so at most MAX_ROWS [3] rows start together.
+# SETS=DIR (e.g. tools/gpu_lh_sets.sh's DIR): DIR/<set> (long_horizon_train, long_horizon_eval,
+# r2r_train, r2r_eval, those it holds) is linked into every row's WORK that lacks it, so the rows
+# share one copy of sets generated once (their gen steps find them complete; a linked set is not
+# packed into the row's lh_data.tgz).
 # env: BASE, MAX_ROWS, MEM_FRACTION [0.9 / the number of rows: XLA_PYTHON_CLIENT_MEM_FRACTION of each
 # row's processes, so no one process preallocates the card], and everything gpu_ablation.sh reads
 # (TASKS, EVAL_EPISODES, EVAL_BATCH, EXTRA, ADOPT, DRY, KILL_S) is passed through to every row,
@@ -27,6 +31,7 @@ ROWS=${2:?usage: gpu_ablation_rows.sh OUT ROWS [TIMEOUT_S]}
 TIMEOUT_S=${3:-540}
 BASE=$(realpath -m "${BASE:-/tmp/abl/rows}") OUT=$(realpath -m "$OUT")
 [ -n "${RESUME:-}" ] && RESUME=$(realpath -m "$RESUME")
+[ -n "${SETS:-}" ] && SETS=$(realpath -m "$SETS")
 cd "$(dirname "$0")/.." || exit 2  # gpu_ablation.sh reads data/repro/ and tools/ from the tree's root
 IFS=, read -ra rows <<< "$ROWS"
 n=${#rows[@]}
@@ -50,6 +55,12 @@ echo "gpu_ablation_rows: $n rows at once (${rows[*]}), XLA_PYTHON_CLIENT_MEM_FRA
 pids=()
 for r in "${rows[@]}"; do
   mkdir -p "$OUT/$r" "$BASE/$r"
+  if [ -n "${SETS:-}" ]; then
+    mkdir -p "$BASE/$r/work"
+    for d in long_horizon_train long_horizon_eval r2r_train r2r_eval; do
+      [ -d "$SETS/$d" ] && [ ! -e "$BASE/$r/work/$d" ] && ln -s "$(realpath "$SETS/$d")" "$BASE/$r/work/$d"
+    done
+  fi
   resume=""
   [ -n "${RESUME:-}" ] && [ -d "$RESUME/$r" ] && resume=$(realpath "$RESUME/$r")
   RESUME=$resume RUN=$BASE/$r/lh WORK=$BASE/$r/work PIPELINE=1 XLA_PYTHON_CLIENT_MEM_FRACTION=$FRACTION \

@@ -247,13 +247,14 @@ def test_runner_with_exports_and_rerun(full, tmp_path, capsys):
 
 
 def test_policy_auto_resumes_a_set_with_the_policy_it_recorded(tmp_path):
-    """``--policy auto``: a new --out gets the shipped policy; resuming the committed long-horizon
-    set (generated with the previous policy, kept under data/policies/) picks that policy by its
-    sha256, so the resume check passes instead of refusing the set as a different dataset."""
+    """``--policy auto``: a new --out gets the shipped policy; resuming the committed R2R training
+    set (generated with the previous policy, kept under data/policies/, and before
+    ``task.goal_gap`` existed) picks that policy by its sha256, so the resume check passes
+    instead of refusing the set as a different dataset."""
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     import tarfile
 
-    with tarfile.open(os.path.join(root, "data", "repro", "lh869", "train_869.tgz")) as t:
+    with tarfile.open(os.path.join(root, "data", "repro", "r869", "train_869.tgz")) as t:
         t.extractall(tmp_path, filter="data")
     out = str(tmp_path / "train_869")
     recorded = S.load_manifest(out).config["policy_sha256"]
@@ -264,7 +265,31 @@ def test_policy_auto_resumes_a_set_with_the_policy_it_recorded(tmp_path):
         picked = runner.resolve_policy("auto", out)
         assert picked != runner.DEFAULT_POLICY and S.sha256_file(picked) == recorded
         assert runner.resolve_policy("standing", out) == "standing"
-        assert runner.main(["--episodes", "869", "--out", out, "--task", "long_horizon", "--seed", "0",
+        assert runner.main(["--episodes", "869", "--out", out, "--task", "r2r", "--seed", "0",
                             "--houses", "64", "--batch", "1024", "--preset", "paper", "--no-progress"]) == 0
     finally:
         os.chdir(cwd)
+
+
+def test_saved_configs_without_goal_gap_read_as_the_legacy_draw(tmp_path):
+    """A set committed before ``task.goal_gap`` existed was drawn without it: its config reads
+    back with goal_gap 0, an R2R one (which the gap does not touch) compares equal to today's
+    default, and a long-horizon one is refused as a different dataset, naming the key."""
+    lh = G.DatasetConfig(episodes=4, houses=1, task=TaskConfig(task="long_horizon"))
+    lh = dataclasses.replace(lh, nav=dataclasses.replace(lh.nav, long_horizon=True))
+    r2r = G.DatasetConfig(episodes=4, houses=1)
+    for cfg in (lh, r2r):
+        saved = G.config_dict(cfg)
+        del saved["task"]["goal_gap"]  # as written before the field existed
+        assert G.config_from_dict(saved).task.goal_gap == 0.0
+        assert "goal_gap" not in saved["task"], "reading does not change the saved dict"
+        out = tmp_path / cfg.task.task
+        out.mkdir()
+        S.save_manifest(str(out), S.Manifest(saved, S.config_hash(saved), "", [], False))
+        if cfg.task.task == "r2r":
+            assert G.check_out_dir(str(out), cfg) is not None
+        else:
+            with pytest.raises(S.DatasetError, match="config differs: task.goal_gap"):
+                G.check_out_dir(str(out), cfg)
+            legacy = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, goal_gap=0.0))
+            assert G.check_out_dir(str(out), legacy) is not None

@@ -73,6 +73,39 @@ def test_long_horizon_task_structure(sampler):
         assert t.instruction.startswith(("Take the", "Go to the")) and t.instruction.endswith(".")
 
 
+def _set_distance(sampler, a: int, b: int) -> float:
+    """Geodesic metres between two goal sets, read off ``a``'s field at ``b``'s cells (the other
+    direction from ``Sampler.set_gap``)."""
+    fa, fb = sampler.field(a), sampler.field(b)
+    return float(np.min(fa[fb <= 1e-6]))
+
+
+def _start_distances(sampler, task) -> list[float]:
+    return [sampler.distance_from(t, np.asarray(task.start[:2])) for t in task.targets]
+
+
+def test_long_horizon_goals_lie_apart_from_the_start_and_the_previous_goal(sampler):
+    """task.goal_gap (3 m): no later goal set within 3 m of the start (a robot that only says
+    Stop fails every subtask) or of the previous goal set (a second Stop where a subtask ended
+    fails the next); with 0 (the draw before session 46) the same house gives both."""
+    tasks = [sample_long_horizon(sampler, np.random.default_rng([5, k])) for k in range(12)]
+    assert sampler.cfg.goal_gap == 3.0
+    for t in tasks:
+        assert min(_start_distances(sampler, t)) >= 3.0, t
+        for a, b in zip(t.targets, t.targets[1:]):
+            assert _set_distance(sampler, a, b) >= 3.0 and sampler.set_gap(a, b) == pytest.approx(_set_distance(sampler, a, b))
+    legacy = Sampler(sampler.house, TaskConfig(goal_gap=0.0), GEO)
+    old = [sample_long_horizon(legacy, np.random.default_rng([5, k])) for k in range(40)]
+    assert any(min(_start_distances(legacy, t)[1:]) < 1.0 for t in old), "the legacy draw puts later goals at the start"
+    assert any(_set_distance(legacy, a, b) < 3.0 for t in old for a, b in zip(t.targets, t.targets[1:]))
+
+
+def test_goal_gap_too_wide_for_the_house_fails_clearly():
+    s = Sampler(generate_house(1), TaskConfig(task="long_horizon", goal_gap=19.0, attempts=20), GEO)
+    with pytest.raises(ConfigError, match="task.goal_gap=19.0"):
+        sample_long_horizon(s, np.random.default_rng(0))
+
+
 def test_bad_task_config():
     with pytest.raises(ConfigError, match="task.task"):
         TaskConfig(task="fetch")
@@ -82,3 +115,5 @@ def test_bad_task_config():
         TaskConfig(min_subtasks=3, max_subtasks=2)
     with pytest.raises(ConfigError, match=r"task.start_clearance=-1"):
         TaskConfig(start_clearance=-1.0)
+    with pytest.raises(ConfigError, match=r"task.goal_gap=-0.5"):
+        TaskConfig(goal_gap=-0.5)

@@ -138,8 +138,37 @@ def config_dict(cfg: DatasetConfig) -> dict[str, Any]:
     return json.loads(C.to_json(cfg))
 
 
+# (section, key) -> the value a saved dataset config without the key was generated with: fields
+# added after sets were committed, whose defaults changed what is drawn
+LEGACY_DEFAULTS: dict[tuple[str, str], Any] = {("task", "goal_gap"): 0.0}
+# (section, key) -> the task type it has no effect on (left out when two configs are compared)
+UNUSED_BY_TASK: dict[tuple[str, str], str] = {("task", "goal_gap"): "r2r"}
+
+
+def with_legacy_defaults(d: dict[str, Any]) -> dict[str, Any]:
+    """A saved config dict with the keys of ``LEGACY_DEFAULTS`` it lacks set to their legacy
+    values (a copy; sections it lacks stay absent)."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in d.items()}
+    for (sec, key), val in LEGACY_DEFAULTS.items():
+        if isinstance(out.get(sec), dict):
+            out[sec].setdefault(key, val)
+    return out
+
+
+def comparable_config(d: dict[str, Any]) -> dict[str, Any]:
+    """The config dict two datasets are compared by (resume): legacy values filled in, keys with
+    no effect on the set's task type left out, so an R2R set committed before ``task.goal_gap``
+    existed still resumes."""
+    out = with_legacy_defaults(d)
+    task = (out.get("task") or {}).get("task")
+    for (sec, key), unused in UNUSED_BY_TASK.items():
+        if task == unused and isinstance(out.get(sec), dict):
+            out[sec].pop(key, None)
+    return out
+
+
 def config_from_dict(d: dict[str, Any]) -> DatasetConfig:
-    return C.from_dict(DatasetConfig, d)
+    return C.from_dict(DatasetConfig, with_legacy_defaults(d))
 
 
 def diff_configs(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -172,6 +201,7 @@ class PoolSampler(Sampler):
         self.centers = np.asarray(geodesic.cell_centers(jnp.asarray(self.origin), geo))
         self.start_ok = start_mask(free, cfg, geo)
         self._fields = {i: fields[i] for i in range(len(house.objects))}
+        self._gaps: dict[tuple[int, int], float] = {}
         self._cells: dict[tuple, np.ndarray] = {}
 
     def field(self, obj: int) -> np.ndarray:
@@ -280,8 +310,9 @@ def build_pool(cfg: DatasetConfig, log: Callable[[str], None] | None = None) -> 
                 f"task: none of the dataset.houses={cfg.houses} houses gives a long-horizon task with "
                 f"{tcfg.min_subtasks}-{tcfg.max_subtasks} subtasks over <= {tcfg.max_regions} regions and per-subtask "
                 f"geodesic distances in [task.min_distance={tcfg.min_distance}, task.max_distance={tcfg.max_distance}] m "
-                f"(longest geodesic distance to an object in the pool: {longest:.1f} m); widen the range or "
-                f"task.max_regions, or use larger houses")
+                f"and goal sets >= task.goal_gap={tcfg.goal_gap} m from the start and from each other (longest "
+                f"geodesic distance to an object in the pool: {longest:.1f} m); widen the range or task.max_regions, "
+                f"lower task.goal_gap, or use larger houses")
         raise ConfigError(
             f"task.min_distance={tcfg.min_distance}, task.max_distance={tcfg.max_distance}: none of the "
             f"dataset.houses={cfg.houses} houses has an open-floor start (task.start_clearance="
@@ -981,8 +1012,9 @@ def check_out_dir(out: str, cfg: DatasetConfig) -> S.Manifest | None:
     if os.path.exists(S.manifest_path(out)):
         m = S.load_manifest(out)
         mine = config_dict(cfg)
-        if m.config_hash != S.config_hash(mine):
-            diff = diff_configs(m.config, mine)
+        saved, now = comparable_config(m.config), comparable_config(mine)
+        if S.config_hash(saved) != S.config_hash(now):
+            diff = diff_configs(saved, now)
             raise S.DatasetError(
                 f"--out {out} holds a different dataset (config differs: {'; '.join(diff[:6]) or 'format'}); "
                 f"use another --out or delete it")

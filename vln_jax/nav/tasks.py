@@ -6,7 +6,9 @@ the robot's body touches nothing at any yaw), a goal object (its goal set: free 
 [``min_distance``, ``max_distance``]. Long-horizon: the LH-VLN form, e.g. "take the bag in the
 bedroom to the desk in the office" = Move_to('bag_0'), Grab('bag'), Move_to('desk_4'),
 Release('bag'): 2-4 navigation subtasks whose targets lie in 1-2 regions, a portable object for
-every Grab. Host-side (numpy + the jitted geodesics); deterministic per rng.
+every Grab; every goal set lies at least ``goal_gap`` metres (geodesic) from the start and from
+the previous subtask's goal set, so no subtask is done by standing still at the start or by a
+second Stop where the previous subtask ended. Host-side (numpy + the jitted geodesics); deterministic per rng.
 """
 
 from __future__ import annotations
@@ -38,6 +40,16 @@ class TaskConfig:
     # ~0.7 m long and starts at a random yaw, so a start on any free cell can put its body into
     # furniture, where it is wedged (cannot turn) or thrown over; 0 = any free cell
     start_clearance: float = 0.5
+    # long-horizon only: metres (geodesic) from the task's start and from the previous subtask's
+    # goal set to each goal set. Without it (0: the draw before session 46, and the legacy value
+    # of a saved config without the key) a later goal can lie at the start: 239 of the 2131
+    # subtasks of the lh869 evaluation set had their goal within 1 m of it, so a robot that only
+    # ever said Stop scored ISR 0.112 (NOTES.md, session 45), and consecutive goal sets could
+    # touch (the expert's lone Stop). With it, standing still, or a second Stop where the last
+    # subtask ended, is >= goal_gap - nav.success_distance metres from success. Goal sets two
+    # subtasks apart may still be close (the robot has walked away in between); requiring every
+    # pair apart left ~1% of the draws with 3 subtasks on 16 paper-world houses (~9% with this).
+    goal_gap: float = 3.0
 
     def __post_init__(self) -> None:
         _check_choice(self, "task", TASK_TYPES)
@@ -51,6 +63,7 @@ class TaskConfig:
         _check_int(self, "max_regions", 1, 8)
         _check_int(self, "attempts", 1, 100000)
         _check_float(self, "start_clearance", 0.0, 2.0)
+        _check_float(self, "goal_gap", 0.0, 20.0)
 
 
 @dataclass(frozen=True)
@@ -95,6 +108,7 @@ class Sampler:
         self.centers = np.asarray(geodesic.cell_centers(self.grid.origin, geo))
         self.start_ok = start_mask(self.free, cfg, geo)
         self._fields: dict[int, np.ndarray] = {}
+        self._gaps: dict[tuple[int, int], float] = {}
 
     def field(self, obj: int) -> np.ndarray:
         if obj not in self._fields:
@@ -114,6 +128,16 @@ class Sampler:
         f = self.field(obj)
         cells = np.argwhere(f <= 1e-6)
         return self.centers[tuple(cells[rng.integers(len(cells))])]
+
+    def set_gap(self, a: int, b: int) -> float:
+        """Geodesic metres between the goal sets of objects ``a`` and ``b`` (0 where they touch,
+        inf where no cell of one reaches the other): the field of ``b`` at its nearest cell of
+        ``a``'s set."""
+        key = (min(a, b), max(a, b))
+        if key not in self._gaps:
+            fa, fb = self.field(key[0]), self.field(key[1])
+            self._gaps[key] = float(np.min(fb[fa <= 1e-6], initial=np.inf))
+        return self._gaps[key]
 
     def start_cells(self, obj: int, lo: float, hi: float) -> np.ndarray:
         """[N, 2] grid indices a start may use: open floor, geodesic distance to ``obj`` in [lo, hi]."""
@@ -157,6 +181,16 @@ def _nice(name: str) -> str:
     return " ".join(parts)
 
 
+def separated(sampler: Sampler, targets: list[int], start: np.ndarray, gap: float) -> bool:
+    """Every target's goal set is >= ``gap`` metres (geodesic) from ``start`` ([2] world xy) and
+    from the previous target's goal set; always true for ``gap`` 0 (no field is computed)."""
+    if gap <= 0.0:
+        return True
+    if any(sampler.distance_from(t, start) < gap for t in targets):
+        return False
+    return all(sampler.set_gap(a, b) >= gap for a, b in zip(targets, targets[1:]))
+
+
 def sample_long_horizon(sampler: Sampler, rng: np.random.Generator) -> LongHorizonTask:
     """A deliver task (Move_to(portable), Grab, Move_to(place), Release) optionally followed or
     preceded by visits, with 2-4 navigation subtasks over at most ``max_regions`` regions."""
@@ -190,7 +224,7 @@ def sample_long_horizon(sampler: Sampler, rng: np.random.Generator) -> LongHoriz
                 break
             dists.append(d)
             here = sampler.goal_cell(t, rng)
-        if not ok:
+        if not ok or not separated(sampler, targets, start, cfg.goal_gap):
             continue
         subtasks: list[tuple[str, str]] = []
         for t in targets:
@@ -210,5 +244,6 @@ def sample_long_horizon(sampler: Sampler, rng: np.random.Generator) -> LongHoriz
                                kind="deliver" if not extra else "deliver+visit")
     raise ConfigError(
         f"task: house {h.seed} gave no long-horizon task with {cfg.min_subtasks}-{cfg.max_subtasks} subtasks "
-        f"over <= {cfg.max_regions} regions and per-subtask distances in [{cfg.min_distance}, {cfg.max_distance}] m "
-        f"after {cfg.attempts} draws; widen task.max_regions or the distance range")
+        f"over <= {cfg.max_regions} regions, per-subtask distances in [{cfg.min_distance}, {cfg.max_distance}] m and "
+        f"goal sets >= task.goal_gap={cfg.goal_gap} m from the start and from each other after {cfg.attempts} draws; "
+        f"widen task.max_regions or the distance range, or lower task.goal_gap")
