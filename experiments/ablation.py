@@ -24,6 +24,10 @@ closed loop on the same evaluation episodes:
 - ``topological``: teacher forcing with the topological-graph memory;
 - ``combined``: both memories, then DAgger, evaluated with the bank.
 
+Long-horizon tasks also get the reference row ``floor`` (``evaluate --agent stop``: Stop at every
+decision, so each subtask is judged where the robot stood; the table's stand-still floor): ISR,
+CSR, CGT or TAR at or below it is not navigation (NOTES.md, session 45).
+
 Every step is one runner process (``python -m experiments.<runner>``) with its log in
 ``DIR/logs/<step>.log``; a finished step leaves ``DIR/steps/<step>.json`` (rc, seconds) and is
 skipped when the command is run again, so a killed run resumes at the step it was in
@@ -64,6 +68,7 @@ from dataclasses import dataclass
 from vln_jax.precision import MATMUL_PRECISIONS  # names only: jax is not imported
 
 ROWS = ("baseline", "dagger", "short_long", "topological", "combined")
+FLOOR_ROW = "floor"  # long-horizon reference: ``evaluate --agent stop`` on the evaluation set
 TASKS = ("r2r", "long_horizon")
 EVAL_SPLIT = {"r2r": "unseen", "long_horizon": "long_horizon"}
 KEPT_FILES = ("log.jsonl", "loss.png", "actions.png", "confusion.json", "config.json")
@@ -244,6 +249,12 @@ def plan(args: argparse.Namespace) -> list[Step]:
                 ev += ["--bank", train_d, "--bank-episodes", str(args.bank_episodes)]
             if r in args.rows:
                 steps.append(Step(f"{task}.{r}.eval", tuple(ev)))
+        if task == "long_horizon":  # the reference row: what standing still scores on these tasks
+            steps.append(Step(f"{task}.{FLOOR_ROW}.eval", (
+                "experiments.evaluate", "--agent", "stop", "--data", eval_d, "--split", EVAL_SPLIT[task],
+                "--episodes", str(args.eval_episodes), "--batch", str(args.eval_batch), "--policy", args.policy,
+                "--out", os.path.join(args.out, "eval", f"{task}.{FLOOR_ROW}"), "--videos", "0", "--maps", "0",
+                "--no-progress")))
     return steps
 
 

@@ -54,7 +54,14 @@ def test_plan_long_horizon_and_overrides(tmp_path):
     st = steps_of(["--out", str(tmp_path), "--tasks", "long_horizon", "--rows", "topological", "--policy",
                    "standing", "--", "task.max_distance=2.5"])
     assert list(st) == ["long_horizon.gen_train", "long_horizon.gen_eval", "long_horizon.topological.train",
-                        "long_horizon.topological.eval"]
+                        "long_horizon.topological.eval", "long_horizon.floor.eval"]
+    # the reference row: Stop at every decision, on the rows' evaluation set, with their policy
+    floor = st["long_horizon.floor.eval"]
+    assert flag(floor, "--agent") == "stop" and "--checkpoint" not in floor.argv
+    for f in ("--data", "--episodes", "--split", "--policy"):
+        assert flag(floor, f) == flag(st["long_horizon.topological.eval"], f), f
+    assert flag(floor, "--out") == os.path.join(str(tmp_path), "eval", "long_horizon.floor")
+    assert not any(n.endswith(".floor.eval") for n in steps_of(["--out", str(tmp_path), "--tasks", "r2r"]))
     assert st["long_horizon.gen_train"].argv[-1] == "task.max_distance=2.5"
     assert flag(st["long_horizon.gen_train"], "--task") == "long_horizon"
     assert flag(st["long_horizon.topological.eval"], "--split") == "long_horizon"
@@ -275,6 +282,14 @@ def test_table_from_reports(tmp_path):
     assert "| baseline (teacher forcing, single state) | 1000 | 0.250 |" in md
     assert "### long_horizon" in md and "| topological | 3 subtasks | 6 | 0.050 |" in md
     assert "| topological | mount=head | 10 |" in md and "Warning" not in md
+    assert "reference: stand still" not in md
+    # the stand-still reference comes after the variants, with its numbers spelled out below
+    fake_report(a, "long_horizon", "floor", dict(lh, sr=0.0, isr=0.112, tar=0.325), lh=True)
+    T.write_table([a, b], str(tmp_path / "t3"))
+    md = open(str(tmp_path / "t3" / "table.md")).read()
+    lh_part = md[md.index("### long_horizon"):]
+    assert lh_part.index("| + topological memory |") < lh_part.index("| reference: stand still (Stop at every decision) |")
+    assert "ISR 0.112" in lh_part and "TAR 0.325" in lh_part
     # rows evaluated on different datasets are flagged
     fake_report(b, "r2r", "baseline", dict(r2r, success=0.25), hash_="g" * 64)
     fake_report(b, "r2r", "dagger", dict(r2r, success=0.45), hash_="f" * 64)

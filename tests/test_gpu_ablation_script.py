@@ -103,7 +103,8 @@ def test_unset_adopt_without_abl_rows_trains_here(tmp_path):
                         "120"], cwd=tree, env=e, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0 and "ablation rc=0" in p.stdout, p.stdout + p.stderr
     assert "no abl_rows/adopt.json here: nothing adopted" in p.stdout, p.stdout
-    steps = [line.split()[0] for line in p.stdout.splitlines() if line.startswith("long_horizon.")]
+    steps = [line.split()[0] for line in p.stdout.splitlines()
+             if line.startswith("long_horizon.") and not line.startswith("long_horizon.floor.")]
     assert steps[-3:] == ["long_horizon.baseline.train", "long_horizon.dagger.dagger", "long_horizon.dagger.eval"], steps
     assert "long_horizon.baseline.eval" not in steps
 

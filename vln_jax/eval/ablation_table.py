@@ -8,7 +8,8 @@ report of the same task and row replaces an earlier one), :func:`write_table` wr
 evaluation split, SR minus the baseline's, and the cost (teacher-forced training samples/s,
 the training and DAgger wall seconds, closed-loop episodes/s, peak device memory of the
 evaluation, the bytes of recurrent state + memory one episode carries); long-horizon tasks also
-get the breakdown by task length (2/3/4 subtasks) and camera mount. Every row also shows its
+get the breakdown by task length (2/3/4 subtasks) and camera mount, and the reference row
+``floor`` (``evaluate --agent stop``: what standing still scores) after the variants. Every row also shows its
 teacher-forced run's validation accuracy beside the majority-class floor
 (``runs/<task>.<row>.tf/confusion.json``) and its recall per action (F / L / R / S: a long-horizon
 navigator that never predicts Stop ends no subtask), and the table warns when that run collapsed
@@ -31,7 +32,9 @@ from vln_jax.eval.report import markdown_table
 from vln_jax.train.val_report import read_summary
 
 ROW_ORDER = ("baseline", "dagger", "short_long", "topological", "combined")
+REFERENCE_ROWS = ("floor",)  # shown after the rows: an agent, not a trained variant
 ROW_LABEL = {
+    "floor": "reference: stand still (Stop at every decision)",
     "baseline": "baseline (teacher forcing, single state)",
     "dagger": "+ on-policy imitation (DAgger)",
     "short_long": "+ short/long-term memory (MGDM)",
@@ -164,7 +167,7 @@ def _fmt(v: Any) -> str:
 
 
 def task_tables(entries: dict[tuple[str, str], dict[str, Any]], task: str) -> list[str]:
-    rows = [entries[(task, r)] for r in ROW_ORDER if (task, r) in entries]
+    rows = [entries[(task, r)] for r in ROW_ORDER + REFERENCE_ROWS if (task, r) in entries]
     if not rows:
         return []
     lh = rows[0]["long_horizon"]
@@ -207,6 +210,12 @@ def task_tables(entries: dict[tuple[str, str], dict[str, Any]], task: str) -> li
         lines += ["", f"**Warning: the teacher-forced run of {', '.join(collapsed)} collapsed onto one "
                   f"action** (validation predictions >= 98% one action): those rows show what that "
                   f"action alone scores, not a learned navigator.", ""]
+    floor = entries.get((task, "floor"))
+    if floor:
+        f = floor["summary"]["overall"]
+        lines += ["", f"The reference row Stops at every decision, so each subtask is judged where the robot "
+                  f"stands: ISR {f.get('isr', 0):.3f}, CSR {f.get('csr', 0):.3f}, CGT {f.get('cgt', 0):.3f}, TAR "
+                  f"{f.get('tar', 0):.3f} need no navigation; at or below them a row shows none beyond standing still.", ""]
     if lh:
         lines += ["", f"{task} by task length and camera mount:", ""]
         hb = ["variant", "group", "tasks", *[c for c, _ in LH_METRICS]]
