@@ -293,3 +293,11 @@ def test_saved_configs_without_goal_gap_read_as_the_legacy_draw(tmp_path):
                 G.check_out_dir(str(out), cfg)
             legacy = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, goal_gap=0.0))
             assert G.check_out_dir(str(out), legacy) is not None
+    # goal_gap None stands for task.min_distance: a legacy set drawn at min_distance 0 (no gap
+    # either way) resumes under today's default
+    near = dataclasses.replace(lh, task=dataclasses.replace(lh.task, min_distance=0.0))
+    saved = G.config_dict(near)
+    del saved["task"]["goal_gap"]
+    (tmp_path / "near").mkdir()
+    S.save_manifest(str(tmp_path / "near"), S.Manifest(saved, S.config_hash(saved), "", [], False))
+    assert near.task.goal_gap is None and G.check_out_dir(str(tmp_path / "near"), near) is not None

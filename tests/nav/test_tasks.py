@@ -85,11 +85,11 @@ def _start_distances(sampler, task) -> list[float]:
 
 
 def test_long_horizon_goals_lie_apart_from_the_start_and_the_previous_goal(sampler):
-    """task.goal_gap (3 m): no later goal set within 3 m of the start (a robot that only says
+    """task.goal_gap (default: task.min_distance, 3 m): no later goal set within 3 m of the start (a robot that only says
     Stop fails every subtask) or of the previous goal set (a second Stop where a subtask ended
     fails the next); with 0 (the draw before session 46) the same house gives both."""
     tasks = [sample_long_horizon(sampler, np.random.default_rng([5, k])) for k in range(12)]
-    assert sampler.cfg.goal_gap == 3.0
+    assert sampler.cfg.goal_gap is None and sampler.cfg.gap == 3.0  # None: task.min_distance
     for t in tasks:
         assert min(_start_distances(sampler, t)) >= 3.0, t
         for a, b in zip(t.targets, t.targets[1:]):

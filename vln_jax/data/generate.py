@@ -156,10 +156,14 @@ def with_legacy_defaults(d: dict[str, Any]) -> dict[str, Any]:
 
 
 def comparable_config(d: dict[str, Any]) -> dict[str, Any]:
-    """The config dict two datasets are compared by (resume): legacy values filled in, keys with
-    no effect on the set's task type left out, so an R2R set committed before ``task.goal_gap``
+    """The config dict two datasets are compared by (resume): legacy values filled in,
+    ``task.goal_gap`` None as the ``task.min_distance`` it stands for, keys with no effect on the
+    set's task type left out, so an R2R set committed before ``task.goal_gap``
     existed still resumes."""
     out = with_legacy_defaults(d)
+    t = out.get("task")
+    if isinstance(t, dict) and "goal_gap" in t and t["goal_gap"] is None:  # None draws as min_distance
+        t["goal_gap"] = t.get("min_distance")
     task = (out.get("task") or {}).get("task")
     for (sec, key), unused in UNUSED_BY_TASK.items():
         if task == unused and isinstance(out.get(sec), dict):
@@ -310,7 +314,7 @@ def build_pool(cfg: DatasetConfig, log: Callable[[str], None] | None = None) -> 
                 f"task: none of the dataset.houses={cfg.houses} houses gives a long-horizon task with "
                 f"{tcfg.min_subtasks}-{tcfg.max_subtasks} subtasks over <= {tcfg.max_regions} regions and per-subtask "
                 f"geodesic distances in [task.min_distance={tcfg.min_distance}, task.max_distance={tcfg.max_distance}] m "
-                f"and goal sets >= task.goal_gap={tcfg.goal_gap} m from the start and from each other (longest "
+                f"and goal sets >= task.goal_gap={tcfg.gap} m from the start and from the previous goal set (longest "
                 f"geodesic distance to an object in the pool: {longest:.1f} m); widen the range or task.max_regions, "
                 f"lower task.goal_gap, or use larger houses")
         raise ConfigError(

@@ -41,7 +41,8 @@ class TaskConfig:
     # furniture, where it is wedged (cannot turn) or thrown over; 0 = any free cell
     start_clearance: float = 0.5
     # long-horizon only: metres (geodesic) from the task's start and from the previous subtask's
-    # goal set to each goal set. Without it (0: the draw before session 46, and the legacy value
+    # goal set to each goal set; None: ``min_distance``, the rule the first subtask's goal already
+    # follows (so a test set with min_distance 0 draws as before). Without it (0: the draw before session 46, and the legacy value
     # of a saved config without the key) a later goal can lie at the start: 239 of the 2131
     # subtasks of the lh869 evaluation set had their goal within 1 m of it, so a robot that only
     # ever said Stop scored ISR 0.112 (NOTES.md, session 45), and consecutive goal sets could
@@ -49,7 +50,7 @@ class TaskConfig:
     # subtask ended, is >= goal_gap - nav.success_distance metres from success. Goal sets two
     # subtasks apart may still be close (the robot has walked away in between); requiring every
     # pair apart left ~1% of the draws with 3 subtasks on 16 paper-world houses (~9% with this).
-    goal_gap: float = 3.0
+    goal_gap: float | None = None
 
     def __post_init__(self) -> None:
         _check_choice(self, "task", TASK_TYPES)
@@ -63,7 +64,13 @@ class TaskConfig:
         _check_int(self, "max_regions", 1, 8)
         _check_int(self, "attempts", 1, 100000)
         _check_float(self, "start_clearance", 0.0, 2.0)
-        _check_float(self, "goal_gap", 0.0, 20.0)
+        if self.goal_gap is not None:
+            _check_float(self, "goal_gap", 0.0, 20.0)
+
+    @property
+    def gap(self) -> float:
+        """Metres every long-horizon goal set keeps from the start and the previous goal set."""
+        return self.min_distance if self.goal_gap is None else self.goal_gap
 
 
 @dataclass(frozen=True)
@@ -224,7 +231,7 @@ def sample_long_horizon(sampler: Sampler, rng: np.random.Generator) -> LongHoriz
                 break
             dists.append(d)
             here = sampler.goal_cell(t, rng)
-        if not ok or not separated(sampler, targets, start, cfg.goal_gap):
+        if not ok or not separated(sampler, targets, start, cfg.gap):
             continue
         subtasks: list[tuple[str, str]] = []
         for t in targets:
@@ -245,5 +252,5 @@ def sample_long_horizon(sampler: Sampler, rng: np.random.Generator) -> LongHoriz
     raise ConfigError(
         f"task: house {h.seed} gave no long-horizon task with {cfg.min_subtasks}-{cfg.max_subtasks} subtasks "
         f"over <= {cfg.max_regions} regions, per-subtask distances in [{cfg.min_distance}, {cfg.max_distance}] m and "
-        f"goal sets >= task.goal_gap={cfg.goal_gap} m from the start and from each other after {cfg.attempts} draws; "
+        f"goal sets >= task.goal_gap={cfg.gap} m from the start and from the previous goal set after {cfg.attempts} draws; "
         f"widen task.max_regions or the distance range, or lower task.goal_gap")
