@@ -120,20 +120,47 @@ def _small_batch(cfg, b: int = 2, t: int = 2) -> dict[str, jnp.ndarray]:  # noqa
             "actions": jnp.asarray([[LEFT, RIGHT], [FWD, LEFT]], jnp.int32), "valid": jnp.ones((b, t), bool)}
 
 
+def _loop_batch(cfg):  # noqa: ANN001, ANN202
+    """A B = 2, T = 3 batch in ``loop.train``'s layout (raw uint8 frames and metre depths sharded
+    over a 1-device data mesh, then ``data.prepare_batch``), with the mesh: the shapes and layout
+    of tests/train/test_native_train_lh.py's training batches (4 actions, B = 2, T = 3), so the
+    unmirrored step (lr 1e-3, the other OptimConfig defaults) is that file's compiled program too
+    (a persistent-cache hit in whichever runs second)."""
+    from vln_jax.train import data as data_mod
+    from vln_jax.train import parallel
+
+    vc, n = cfg.vision, cfg.language.max_len
+    r = np.random.default_rng(4)
+    raw = {"ids": r.integers(5, 40, (2, n)).astype(np.int32), "lang_mask": np.ones((2, n), bool),
+           "actions": np.array([[LEFT, RIGHT, FWD], [FWD, LEFT, LEFT]], np.int32), "valid": np.ones((2, 3), bool),
+           "rgb_raw": r.integers(0, 256, (2, 3, vc.image_height, vc.image_width, 3), dtype=np.uint8),
+           "depth_raw": r.uniform(0.2, 5.0, (2, 3, vc.depth_height, vc.depth_width)).astype(np.float32)}
+    mesh = parallel.data_mesh(jax.devices()[:1])
+    return data_mod.prepare_batch(parallel.shard_batch(raw, mesh), vc), mesh
+
+
 def test_loop_train_step_trains_on_the_mirrored_batch():
     """One real teacher-forced step with ``mirror=1`` gives the params of the unmirrored step on the
     batch mirrored beforehand (same dropout key): the loss sees the flipped frames and swapped turns."""
+    from vln_jax.train import parallel
+
     cfg = dataclasses.replace(navigator.preset("small"), num_actions=4)
     params = navigator.init(jax.random.key(0), cfg)
-    b = _small_batch(cfg)
+    b, mesh = _loop_batch(cfg)
     pairs = ((7, 9),)
     on = OptimConfig(lr=1e-3, mirror=1.0, mirror_token_pairs=pairs)
     off = OptimConfig(lr=1e-3)
     key = jax.random.key(5)
-    p_on, _, st_on = loop.train_step(params, optim.init(params, on), b, key, cfg, on)
-    mirrored = mirror.mirror_batch(b, jnp.ones((2,), bool), pairs)
-    p_off, _, st_off = loop.train_step(params, optim.init(params, off), mirrored, key, cfg, off)
-    p_plain, _, st_plain = loop.train_step(params, optim.init(params, off), b, key, cfg, off)
+
+    def state(ocfg):  # noqa: ANN001, ANN202
+        return parallel.replicate((params, optim.init(params, ocfg)), mesh)  # loop.train's layout
+
+    p_on, _, st_on = loop.train_step(*state(on), b, key, cfg, on)
+    # mirrored beforehand, then laid out as the batch it came from (same shardings: same program)
+    mirrored = jax.tree.map(lambda x, like: jax.device_put(x, like.sharding),
+                            mirror.mirror_batch(b, jnp.ones((2,), bool), pairs), b)
+    p_off, _, st_off = loop.train_step(*state(off), mirrored, key, cfg, off)
+    p_plain, _, st_plain = loop.train_step(*state(off), b, key, cfg, off)
     np.testing.assert_allclose(float(st_on["loss"]), float(st_off["loss"]), rtol=1e-6)
     for x, y in zip(jax.tree.leaves(p_on), jax.tree.leaves(p_off)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-7)
