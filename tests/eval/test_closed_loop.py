@@ -15,7 +15,6 @@ from vln_jax.config import CameraConfig, PhysicsConfig
 from vln_jax.eval import closed_loop as cl
 from vln_jax.locomotion.policy import load_policy
 from vln_jax.model import navigator
-from vln_jax.model.config import replace as lang_replace
 from vln_jax.nav import env as nav
 from vln_jax.nav import expert
 from vln_jax.sim_jit import sim_jit
@@ -23,20 +22,6 @@ from vln_jax.world import camera, geodesic, physics, render
 
 CAM = CameraConfig(width=16, height=16)
 T = 3  # decisions per test rollout
-
-
-def _tiny() -> navigator.NavigatorConfig:
-    """The small preset made tinier (tests/train/test_dagger.py's student): every module, at
-    widths where XLA:CPU compiles the closed-loop rollout fast."""
-    base = navigator.preset("small")
-    vision = base.vision.replace(image_height=32, image_width=32, resnet_stem_width=8, resnet_depths=(1, 1),
-                                 resnet_widths=(8, 16), depth_height=32, depth_width=32, depth_channels=(8, 8),
-                                 depth_out=16)
-    return dataclasses.replace(base, lxrt_layers=1, visual_dropout=0.0, vision=vision,
-                               language=lang_replace(base.language, num_layers=1))
-
-
-TINY = _tiny()
 
 
 @pytest.fixture(scope="module")
@@ -142,8 +127,8 @@ def test_prev_action_navigator_is_fed_its_own_previous_choice(setup):
     every decision, so only the recurrent state and the previous action (its own argmax, "none"
     first) change its decisions; teacher forcing on that frame with ``previous_actions`` of the
     recorded actions reproduces every decision's probabilities."""
-    env, eps, _ = setup
-    cfg = dataclasses.replace(TINY, prev_action=True)
+    env, eps, ncfg = setup
+    cfg = dataclasses.replace(ncfg, prev_action=True)
     params = navigator.init(jax.random.key(2), cfg)
     # a large embedding, so the previous action moves the decision visibly
     params["prev_action"] = 3.0 * params["prev_action"] / jnp.std(params["prev_action"])
