@@ -84,6 +84,20 @@ def test_oracle_matches_expert_action_at_start(setup, oracle_run):
         assert int(recs.action[i, 0]) == int(want)
 
 
+def navigator_frame(eps, i: int, ncfg):  # noqa: ANN001, ANN201
+    """Jitted ``(trunk pos, quat) -> navigator_frame_inputs`` of the camera at that pose in episode
+    ``i``'s house (the scene is a constant of the program): one compile for every frame (eager
+    op-by-op rendering compiles each primitive and took 3x longer on CPU)."""
+    scene = jax.tree.map(lambda x: x[i], eps.scene)
+
+    @sim_jit
+    def frame(p, q):  # noqa: ANN001, ANN202
+        cp, cq = camera.camera_pose(p, q, CAM.mount)
+        return cl.navigator_frame_inputs(render.render(scene, cp, cq, CAM), ncfg)
+
+    return frame
+
+
 def test_navigator_stepwise_equals_teacher_forced_apply(setup):
     standing, eps, ncfg = setup
     # the shipped walking policy, so every decision sees a new pose (the standing robot would see
@@ -96,16 +110,10 @@ def test_navigator_stepwise_equals_teacher_forced_apply(setup):
     agent = cl.navigator_agent(ncfg, long_horizon=False)
     s0, _, recs = cl.make_rollout(env, agent, record_attention=True)(params, eps, jax.random.key(0))
     i = 1
-    scene = jax.tree.map(lambda x: x[i], eps.scene)
     # the frame seen before decision t: the start pose, then the pose after each earlier action
     pos = np.concatenate([np.asarray(s0.data.qpos[i, :3])[None], np.asarray(recs.pos[i, :-1])])
     quat = np.concatenate([np.asarray(s0.data.qpos[i, 3:7])[None], np.asarray(recs.quat[i, :-1])])
-
-    @sim_jit  # one compile for the T frames (eager op-by-op rendering took 3x longer on CPU)
-    def frame(p, q):
-        cp, cq = camera.camera_pose(p, q, CAM.mount)
-        return cl.navigator_frame_inputs(render.render(scene, cp, cq, CAM), ncfg)
-
+    frame = navigator_frame(eps, i, ncfg)
     rgb, depth = [], []
     for p, q in zip(pos, quat):
         r, d = frame(jnp.asarray(p), jnp.asarray(q))
@@ -134,9 +142,8 @@ def test_prev_action_navigator_is_fed_its_own_previous_choice(setup):
     params["prev_action"] = 3.0 * params["prev_action"] / jnp.std(params["prev_action"])
     s0, _, recs = cl.make_rollout(env, cl.navigator_agent(cfg, long_horizon=False))(params, eps, jax.random.key(0))
     i = 0
-    scene = jax.tree.map(lambda x: x[i], eps.scene)
-    cp, cq = camera.camera_pose(s0.data.qpos[i, :3], s0.data.qpos[i, 3:7], CAM.mount)
-    rgb, depth = cl.navigator_frame_inputs(render.render(scene, cp, cq, CAM), cfg)  # [1, ...]
+    # [1, ...]; the stepwise test's frame program (both episodes are house 2: the same program)
+    rgb, depth = navigator_frame(eps, i, cfg)(s0.data.qpos[i, :3], s0.data.qpos[i, 3:7])
     to_nav = {e: k for k, e in enumerate(cl.NAVIGATOR_TO_ENV)}
     chosen = np.array([to_nav[int(a)] for a in np.asarray(recs.action[i])])  # navigator indices
     prev = navigator.previous_actions(jnp.asarray(chosen), cfg.num_actions)
