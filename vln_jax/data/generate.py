@@ -162,11 +162,12 @@ def comparable_config(d: dict[str, Any]) -> dict[str, Any]:
     existed still resumes."""
     out = with_legacy_defaults(d)
     t = out.get("task")
-    if isinstance(t, dict) and "goal_gap" in t and t["goal_gap"] is None:  # None draws as min_distance
+    if not isinstance(t, dict):
+        return out
+    if "goal_gap" in t and t["goal_gap"] is None:  # TaskConfig.gap: None draws as min_distance
         t["goal_gap"] = t.get("min_distance")
-    task = (out.get("task") or {}).get("task")
     for (sec, key), unused in UNUSED_BY_TASK.items():
-        if task == unused and isinstance(out.get(sec), dict):
+        if t.get("task") == unused and isinstance(out.get(sec), dict):
             out[sec].pop(key, None)
     return out
 
